@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import can
 import numpy as np
@@ -20,13 +22,15 @@ from mamba_hil.config.lab import CanBusSpec
 from mamba_hil.config.robot import Module, RobotConfig
 
 
+RECEIVED_KEPT = 2048  # statuses kept for take_received(): ~2 s of 18 modules at 50 Hz
+
+
 class JointBusError(RuntimeError):
     """The CAN interface could not be opened or the robot's modules do not fit the protocol."""
 
 
-@dataclass(frozen=True, slots=True)
-class ModuleStatus:
-    """The latest status of one module, as the daemon sees it."""
+class ModuleStatus(NamedTuple):
+    """The latest status of one module, as the daemon sees it (a named tuple: cheap to build, immutable)."""
 
     node_id: int
     axis: str  # "horizontal" | "vertical"
@@ -78,7 +82,7 @@ def open_bus(spec: CanBusSpec) -> can.BusABC:
         raise JointBusError(f"cannot open CAN bus {spec.interface}:{spec.channel}: {exc}") from None
 
 
-def sanitize_references(phi: object, n: int, limit: float) -> tuple[np.ndarray, int, int]:
+def sanitize_references(phi: object, n: int, limit: float) -> tuple[list[float], int, int]:
     """``n`` finite angles within +-limit from whatever ``phi`` is.
 
     Returns (angles, replaced, clamped). Non-finite entries become 0; input that is not ``n`` numbers
@@ -87,13 +91,17 @@ def sanitize_references(phi: object, n: int, limit: float) -> tuple[np.ndarray, 
     try:
         values = np.asarray(phi, dtype=float).reshape(-1)
     except (TypeError, ValueError, OverflowError):
-        return np.zeros(n), n, 0
+        return [0.0] * n, n, 0
     if values.shape != (n,):
-        return np.zeros(n), n, 0
-    bad = ~np.isfinite(values)
-    values = np.where(bad, 0.0, values)
-    over = np.abs(values) > limit
-    return np.clip(values, -limit, limit), int(bad.sum()), int(over.sum())
+        return [0.0] * n, n, 0
+    angles, replaced, clamped = [], 0, 0
+    for value in values.tolist():  # a plain loop: n is small, and this runs at the loop rate
+        if not math.isfinite(value):
+            value, replaced = 0.0, replaced + 1
+        elif abs(value) > limit:
+            value, clamped = math.copysign(limit, value), clamped + 1
+        angles.append(value)
+    return angles, replaced, clamped
 
 
 class JointBus:
@@ -124,6 +132,10 @@ class JointBus:
         self._tracks = {m.node_id: _Track(m) for m in robot.modules}
         self._status_ids = {self.protocol.status_id(m.node_id): m.node_id for m in robot.modules}
         self._horizontal = [m.node_id for m in robot.horizontal_modules()]
+        self._received: deque[ModuleStatus] = deque(maxlen=RECEIVED_KEPT)
+        # (node, track, index into phi_1..phi_{N-1}, or None for a vertical module: it gets 0)
+        self._reference_slots = [(node, track, track.module.joint - 1 if track.module.axis == "horizontal" else None)
+                                 for node, track in self._tracks.items()]
         if bus is None:
             if can_spec is None:
                 raise ValueError("JointBus needs a can_spec or an open bus")
@@ -149,11 +161,11 @@ class JointBus:
         angles, replaced, clamped = sanitize_references(phi, self.robot.n_joints, self.limit)
         self.stats.rejected_references += replaced
         self.stats.clamped_references += clamped
-        by_joint = {m.joint: float(angles[m.joint - 1]) for m in self.robot.horizontal_modules()}
-        for node_id, track in self._tracks.items():
-            angle = by_joint[track.module.joint] if track.module.axis == "horizontal" else 0.0
+        enable = bool(enable)
+        for node_id, track, joint_index in self._reference_slots:
             track.counter = (track.counter + 1) % 256
-            self._send(self.protocol.encode_reference(node_id, angle, bool(enable), track.counter))
+            angle = 0.0 if joint_index is None else angles[joint_index]
+            self._send(self.protocol.encode_reference(node_id, angle, enable, track.counter))
 
     def send_enable_all(self, enable: bool) -> None:
         """The group frame: False is the emergency stop (all modules limp until enabled again)."""
@@ -200,7 +212,7 @@ class JointBus:
         if previous is not None:
             track.missed += (frame.sequence - previous.sequence - 1) % 256
         lag = (track.counter - frame.applied_counter) % 256
-        track.status = ModuleStatus(
+        track.status = status = ModuleStatus(
             node_id=frame.node_id,
             axis=track.module.axis,
             joint=track.module.joint,
@@ -215,12 +227,19 @@ class JointBus:
             missed_status=track.missed,
             last_seen=self.clock(),
         )
+        self._received.append(status)
 
     # --- state ----------------------------------------------------------------------------
 
     def status(self) -> dict[int, ModuleStatus]:
         """node_id -> latest status, for the modules heard from so far."""
         return {node: t.status for node, t in self._tracks.items() if t.status is not None}
+
+    def take_received(self) -> list[ModuleStatus]:
+        """Every valid status received since the last call, oldest first (the newest RECEIVED_KEPT)."""
+        received = list(self._received)
+        self._received.clear()
+        return received
 
     def _per_joint(self, value: Callable[[ModuleStatus], float], never_heard: float) -> np.ndarray:
         """``value`` of the latest status of each horizontal module, ordered as phi_1..phi_{N-1}."""

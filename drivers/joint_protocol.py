@@ -8,13 +8,13 @@ computes the worst-case frame length used for the bus-load budget. No byte is pa
 from __future__ import annotations
 
 import math
-
-from dataclasses import dataclass
+from copy import deepcopy
 from pathlib import Path
+from typing import NamedTuple
 
 import can
 import cantools
-from cantools.database.can import Database, Message
+from cantools.database.can import Database, Message, Signal
 
 DBC_PATH = Path(__file__).with_name("mamba_joints.dbc")
 
@@ -33,6 +33,34 @@ FAULT_SIGNALS = {
 FAULT_NAMES = frozenset(FAULT_SIGNALS.values())
 
 
+class CanFrame(can.Message):
+    """A ``can.Message`` with a cheap deep copy.
+
+    python-can's ``virtual`` bus deep-copies every frame once per receiver; ``Message.__deepcopy__``
+    goes through ``copy.deepcopy`` for the channel and the payload, six times the cost of the copy
+    itself, and the in-process field run sends 1800 frames a second.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, object] | None) -> can.Message:
+        channel = self.channel
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=channel if channel is None or isinstance(channel, (str, int)) else deepcopy(channel, memo),
+            dlc=self.dlc,
+            data=bytearray(self.data),
+            is_fd=self.is_fd,
+            is_rx=self.is_rx,
+            bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+        )
+
+
 class FrameError(ValueError):
     """A received frame the protocol cannot accept."""
 
@@ -45,16 +73,16 @@ class MalformedFrame(FrameError):
     """A known ID with a wrong length, a remote/error/FD frame, or values outside the DBC's ranges."""
 
 
-@dataclass(frozen=True, slots=True)
-class Reference:
+# The decoded frames are named tuples: immutable, and built 1800 times a second at a fraction of a
+# frozen dataclass's cost.
+class Reference(NamedTuple):
     node_id: int
     angle: float  # rad, phi_i
     enable: bool
     counter: int
 
 
-@dataclass(frozen=True, slots=True)
-class Status:
+class Status(NamedTuple):
     node_id: int
     angle: float  # rad, measured phi_i
     temperature_c: float
@@ -65,8 +93,7 @@ class Status:
     sequence: int
 
 
-@dataclass(frozen=True, slots=True)
-class GroupEnable:
+class GroupEnable(NamedTuple):
     enable: bool
 
 
@@ -85,13 +112,21 @@ def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
     return g + 8 * dlc + 13 + (g + 8 * dlc - 1) // 4
 
 
+def _field_within(signal: Signal, low: float, high: float) -> bool:
+    """Whether every raw value of the signal's bit field decodes to a value within [low, high]."""
+    if signal.is_float:
+        return False
+    raw = (-(2 ** (signal.length - 1)), 2 ** (signal.length - 1) - 1) if signal.is_signed else (0, 2**signal.length - 1)
+    decoded = sorted(signal.offset + signal.scale * r for r in raw)
+    return low - 1e-9 <= decoded[0] and decoded[1] <= high + 1e-9
+
+
 class JointProtocol:
     """Encode and decode the joint-module frames with the DBC file loaded at run time."""
 
     def __init__(self, dbc_path: Path | str = DBC_PATH) -> None:
         self.dbc_path = Path(dbc_path)
         self.db: Database = cantools.database.load_file(str(dbc_path))
-        self._ranges: dict[int, tuple[tuple[str, float, float], ...]] = {}
         self.group_enable: Message = self.db.get_message_by_name(GROUP_ENABLE)
         self._references: dict[int, Message] = {}
         self._statuses: dict[int, Message] = {}
@@ -105,6 +140,17 @@ class JointProtocol:
             self._by_id[message.frame_id] = ("reference", node, message)
         for node, message in self._statuses.items():
             self._by_id[message.frame_id] = ("status", node, message)
+        # (signal, low, high) per frame ID from the DBC: what cantools' strict mode checks, at a fraction
+        # of its cost. On decode only the signals whose bit field can hold a value outside the range
+        # need a look; on encode the signals given as numbers (flags and counters are built in range).
+        self._ranges: dict[int, dict[str, tuple[float, float]]] = {
+            message.frame_id: {s.name: (-math.inf if s.minimum is None else float(s.minimum),
+                                        math.inf if s.maximum is None else float(s.maximum)) for s in message.signals}
+            for message in self.db.messages}
+        self._decode_ranges: dict[int, tuple[tuple[str, float, float], ...]] = {
+            message.frame_id: tuple((s.name, *self._ranges[message.frame_id][s.name]) for s in message.signals
+                                    if not _field_within(s, *self._ranges[message.frame_id][s.name]))
+            for message in self.db.messages}
         mode_signal = next(iter(self._statuses.values())).get_signal_by_name("Mode")
         self._mode_names: dict[int, str] = {int(k): str(v) for k, v in mode_signal.choices.items()}
         self._mode_values = {name: value for value, name in self._mode_names.items()}
@@ -136,27 +182,22 @@ class JointProtocol:
 
     # --- encoding -------------------------------------------------------------------------
 
-    def _frame(self, message: Message, values: dict[str, object]) -> can.Message:
-        """Encode after checking every signal against the DBC's range (what cantools' strict mode checks,
-        at a third of its cost: this runs 1800 times a second)."""
-        ranges = self._ranges.get(message.frame_id)
-        if ranges is None:
-            ranges = self._ranges[message.frame_id] = tuple(
-                (s.name, -math.inf if s.minimum is None else float(s.minimum),
-                 math.inf if s.maximum is None else float(s.maximum)) for s in message.signals)
-        for name, low, high in ranges:
-            value = values.get(name)
-            if value is None:
-                raise ValueError(f"{message.name}: signal {name} is missing")
+    def _frame(self, message: Message, values: dict[str, object], numbers: tuple[str, ...]) -> can.Message:
+        """Encode after checking the signals named in ``numbers`` against the DBC's range (the others are
+        flags and counters the callers build within their fields). This runs 1800 times a second."""
+        ranges = self._ranges[message.frame_id]
+        for name in numbers:
+            value = values[name]
+            low, high = ranges[name]
             if not low <= value <= high:  # also refuses NaN
                 raise ValueError(f"{message.name}: {name} = {value} is outside [{low}, {high}]")
         data = message.encode(values, strict=False)
-        return can.Message(arbitration_id=message.frame_id, is_extended_id=False, data=data)
+        return CanFrame(arbitration_id=message.frame_id, is_extended_id=False, data=data)
 
     def encode_reference(self, node_id: int, angle: float, enable: bool, counter: int) -> can.Message:
         """A reference frame; ValueError for values outside the DBC's ranges."""
-        values = {"AngleRef": float(angle), "Enable": int(enable), "Counter": counter % 256}
-        return self._frame(self._references[node_id], values)
+        values = {"AngleRef": float(angle), "Enable": int(bool(enable)), "Counter": counter % 256}
+        return self._frame(self._references[node_id], values, ("AngleRef",))
 
     def encode_status(self, status: Status) -> can.Message:
         unknown = status.faults - FAULT_NAMES
@@ -166,16 +207,16 @@ class JointProtocol:
             "Angle": float(status.angle),
             "Temperature": float(status.temperature_c),
             "AppliedCounter": status.applied_counter % 256,
-            "Enabled": int(status.enabled),
-            "Mode": self._mode_values[status.mode],
+            "Enabled": int(bool(status.enabled)),
+            "Mode": self._mode_values[status.mode],  # KeyError for a mode the DBC does not define
             "Sequence": status.sequence % 256,
         }
         for signal, fault in FAULT_SIGNALS.items():
             values[signal] = int(fault in status.faults)
-        return self._frame(self._statuses[status.node_id], values)
+        return self._frame(self._statuses[status.node_id], values, ("Angle", "Temperature"))
 
     def encode_group_enable(self, enable: bool) -> can.Message:
-        return self._frame(self.group_enable, {"EnableAll": int(enable)})
+        return self._frame(self.group_enable, {"EnableAll": int(bool(enable))}, ())
 
     # --- decoding -------------------------------------------------------------------------
 
@@ -196,11 +237,10 @@ class JointProtocol:
             values = message.decode(data, decode_choices=False)
         except Exception as exc:  # cantools raises several types for bad payloads
             raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {exc}") from None
-        for signal in message.signals:
-            value = values[signal.name]
-            low, high = signal.minimum, signal.maximum
-            if (low is not None and value < low - 1e-9) or (high is not None and value > high + 1e-9):
-                raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {signal.name} = {value} outside [{low}, {high}]")
+        for name, low, high in self._decode_ranges[message.frame_id]:
+            value = values[name]
+            if not low - 1e-9 <= value <= high + 1e-9:
+                raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {name} = {value} outside [{low}, {high}]")
         if kind == "group":
             return GroupEnable(enable=bool(values["EnableAll"]))
         if kind == "reference":

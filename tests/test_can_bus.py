@@ -216,7 +216,7 @@ def test_sanitize_references_counts_what_it_replaces():
     assert angles[0] == angles[1] == 0.0 and angles[2] == -LIMIT
     assert (replaced, clamped) == (2, 1)
     angles, replaced, _ = sanitize_references([1.0, 2.0], n, LIMIT)
-    assert not angles.any() and replaced == n
+    assert angles == [0.0] * n and replaced == n
 
 
 def test_send_failures_are_counted_not_raised():

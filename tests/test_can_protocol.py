@@ -83,9 +83,27 @@ def test_group_enable_round_trip():
     assert PROTOCOL.decode(PROTOCOL.encode_group_enable(True)) == GroupEnable(True)
 
 
-def test_encoding_outside_the_dbc_range_refuses():
-    with pytest.raises(ValueError):
-        PROTOCOL.encode_reference(1, 2.0, True, 0)
+@pytest.mark.parametrize("angle", [2.0, -2.0, math.nan, math.inf])
+def test_encoding_a_reference_outside_the_dbc_range_refuses(angle):
+    with pytest.raises(ValueError, match="AngleRef"):
+        PROTOCOL.encode_reference(1, angle, True, 0)
+
+
+@pytest.mark.parametrize("field, value, signal", [("angle", 3.5, "Angle"), ("angle", math.nan, "Angle"),
+                                                  ("temperature_c", 120.0, "Temperature"),
+                                                  ("temperature_c", -30.0, "Temperature")])
+def test_encoding_a_status_outside_the_dbc_range_refuses(field, value, signal):
+    status = Status(17, -0.25, 31.5, 200, True, "hold", frozenset(), 42)._replace(**{field: value})
+    with pytest.raises(ValueError, match=signal):
+        PROTOCOL.encode_status(status)
+
+
+def test_flags_and_counters_are_encoded_within_their_fields():
+    # counters wrap modulo 256, truthy values are flags: a frame never carries a neighbour's bits
+    frame = PROTOCOL.decode(PROTOCOL.encode_reference(1, 0.5, 7, 256 + 3))
+    assert frame.enable is True and frame.counter == 3
+    status = PROTOCOL.decode(PROTOCOL.encode_status(Status(17, 0.0, 25.0, 511, 2, "tracking", frozenset(), 257)))
+    assert (status.applied_counter, status.enabled, status.sequence, status.faults) == (255, True, 1, frozenset())
 
 
 @pytest.mark.parametrize(
