@@ -83,7 +83,7 @@ class DaemonCore:
         self.recorder.write(ch.MISSION, ch.mission_message(mission), clock())
         self.loop = ControlLoop(mission, sink=self.recorder)
         self.timing = TimingStats(1.0 / mission.scenario.control.rate_hz)
-        self._status_seen: dict[int, int] = {}
+        bus.take_received()  # statuses from before this run (a persistent daemon between runs) are not its own
         self._pending_pose_arrival: float | None = None
         self._ticks = 0
         self.last_command: JointCommand | None = None
@@ -101,17 +101,14 @@ class DaemonCore:
 
     # ----- the tick --------------------------------------------------------------------------
     def _log_module_status(self, now: float) -> None:
-        for node, st in self.bus.status().items():
-            if self._status_seen.get(node) == st.sequence and node in self._status_seen:
-                continue
-            self._status_seen[node] = st.sequence
-            self.recorder.write(
-                ch.MODULE_STATUS,
-                {"t": now, "node_id": node, "angle": ch.finite_or_none(st.angle),
-                 "temperature_c": ch.finite_or_none(st.temperature_c), "leak": st.leak,
-                 "faults": sorted(st.faults), "applied_counter": st.applied_counter},
-                now,
-            )
+        """One /module_status message with every status frame received since the last one."""
+        received = self.bus.take_received()
+        if received:
+            self.recorder.write(ch.MODULE_STATUS, {"t": now, "modules": [
+                {"node_id": st.node_id, "rx_t": st.last_seen, "sequence": st.sequence,
+                 "angle": ch.finite_or_none(st.angle), "temperature_c": ch.finite_or_none(st.temperature_c),
+                 "leak": st.leak, "faults": sorted(st.faults), "applied_counter": st.applied_counter}
+                for st in received]}, now)
 
     def health(self) -> ModuleHealth:
         timeout = self.mission.scenario.control.module_timeout_s
@@ -169,7 +166,7 @@ class DaemonCore:
             **(extra or {}),
         }
         run_folder.write_summary(self.run_dir, summary)
-        plots.save_figures(runlog.load(self.run_dir), self.run_dir)
+        plots.save_figures(runlog.load(self.run_dir, plots.CHANNELS), self.run_dir)
         return summary
 
 

@@ -127,12 +127,25 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "mamba_hil.ModuleStatus",
         {
             "t": _TIME,
-            "node_id": _INTEGER,
-            "angle": _NUMBER_OR_NULL,
-            "temperature_c": _NUMBER_OR_NULL,
-            "leak": _BOOLEAN,
-            "faults": {"type": ["integer", "array"], "items": _STRING, "description": "bit mask or names"},
-            "applied_counter": _INTEGER_OR_NULL,
+            "modules": {
+                "type": "array",
+                "description": "every status frame received since the previous message, one item per frame",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "node_id": _INTEGER,
+                        "rx_t": {"type": "number", "description": "control time the frame was received, s"},
+                        "sequence": _INTEGER,
+                        "angle": _NUMBER_OR_NULL,
+                        "temperature_c": _NUMBER_OR_NULL,
+                        "leak": _BOOLEAN,
+                        "faults": {"type": "array", "items": _STRING},
+                        "applied_counter": _INTEGER_OR_NULL,
+                    },
+                    "required": ["node_id", "rx_t", "sequence", "angle", "temperature_c", "leak", "faults",
+                                 "applied_counter"],
+                },
+            },
         },
     ),
     FAULTS: _object(

@@ -36,8 +36,11 @@ def sample_messages(t: float) -> dict[str, dict]:
         ch.CONTROL: {"t": t, "phi0": -0.1, "heading": 0.3, "heading_rate": 0.01, "heading_error": -0.15},
         ch.JOINT_REFS: {"t": t, "enable": True, "horizontal": [0.1 * k - 0.4 for k in range(N_JOINTS)],
                         "vertical": [0.0] * N_JOINTS},
-        ch.MODULE_STATUS: {"t": t, "node_id": 3, "angle": 0.12, "temperature_c": 31.5, "leak": False, "faults": 0,
-                           "applied_counter": 17},
+        ch.MODULE_STATUS: {"t": t, "modules": [
+            {"node_id": 3, "rx_t": t - 0.004, "sequence": 9, "angle": 0.12, "temperature_c": 31.5, "leak": False,
+             "faults": [], "applied_counter": 17},
+            {"node_id": 5, "rx_t": t - 0.003, "sequence": 9, "angle": None, "temperature_c": 70.5, "leak": True,
+             "faults": ["leak", "over_temperature"], "applied_counter": None}]},
         ch.FAULTS: {"t": t, "kind": "leak", "severity": "stop", "node_id": 5, "message": "water in module 5"},
         ch.LOOP_TIMING: {"t": t, "period": 0.0201, "compute": 0.0007, "overruns": 0},
         ch.TRUTH: {"t": t, "cm_x": 1.01, "cm_y": -0.44, "heading": 0.305},
@@ -96,15 +99,15 @@ def test_numpy_values_are_written_as_plain_json(tmp_path):
                                        "horizontal": np.linspace(-0.2, 0.2, N_JOINTS, dtype=np.float32),
                                        "vertical": np.zeros(N_JOINTS)}, np.float64(1.0))
         assert ok
-        assert rec.write(ch.MODULE_STATUS, {"t": 1.0, "node_id": np.int64(4), "angle": np.float32(0.5),
-                                            "temperature_c": None, "leak": False, "faults": ["overheat"],
-                                            "applied_counter": None}, 1.0)
+        assert rec.write(ch.LOOP_TIMING, {"t": 1.0, "period": np.float32(0.02), "compute": np.float64(0.001),
+                                          "overruns": np.int64(4)}, 1.0)
     log = runlog.load(tmp_path / "run.mcap")
     refs = log.channel(ch.JOINT_REFS)[0]
     assert refs["enable"] is True and refs["vertical"] == [0.0] * N_JOINTS
     np.testing.assert_allclose(refs["horizontal"], np.linspace(-0.2, 0.2, N_JOINTS), rtol=1e-6)
-    status = log.channel(ch.MODULE_STATUS)[0]
-    assert status["node_id"] == 4 and status["temperature_c"] is None and status["faults"] == ["overheat"]
+    timing = log.channel(ch.LOOP_TIMING)[0]
+    assert timing["overruns"] == 4 and type(timing["overruns"]) is int
+    assert timing["period"] == pytest.approx(0.02) and timing["compute"] == 0.001
 
 
 BAD_WRITES = [
@@ -217,8 +220,8 @@ def test_writers_on_several_threads_produce_a_consistent_log(tmp_path):
 
         def statuses(node_id: int) -> None:
             for k in range(300):
-                message = {**sample_messages(0.0)[ch.MODULE_STATUS], "node_id": node_id, "applied_counter": k}
-                rec.write(ch.MODULE_STATUS, message, 0.02 * k)
+                message = {**sample_messages(0.0)[ch.FAULTS], "node_id": node_id, "message": str(k)}
+                rec.write(ch.FAULTS, message, 0.02 * k)
                 rec.flush_if_due(float(k))
 
         threads = [threading.Thread(target=statuses, args=(node,)) for node in (1, 3, 5, 7)]
@@ -232,7 +235,7 @@ def test_writers_on_several_threads_produce_a_consistent_log(tmp_path):
         finally:
             sys.setswitchinterval(interval)
     log = runlog.load(path)
-    assert log.complete and log.count(ch.MODULE_STATUS) == 1200
+    assert log.complete and log.count(ch.FAULTS) == 1200
     for node in (1, 3, 5, 7):
-        counters = [m["applied_counter"] for m in log.channel(ch.MODULE_STATUS) if m["node_id"] == node]
+        counters = [int(m["message"]) for m in log.channel(ch.FAULTS) if m["node_id"] == node]
         assert counters == list(range(300))
