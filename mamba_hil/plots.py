@@ -19,6 +19,7 @@ from mamba_hil import log_channels as ch
 from mamba_hil.runlog import RunLog
 
 FIGURE_NAMES = ("trajectory.png", "heading.png", "phi0.png")
+CHANNELS = (ch.MISSION, ch.GUIDANCE, ch.CONTROL, ch.CM, ch.TRUTH)  # what the figures read from a log
 _DPI = 120
 _SWITCH_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 0.9}
 _MODE2_SHADE = {"color": "tab:orange", "alpha": 0.08, "linewidth": 0}

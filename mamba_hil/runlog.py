@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,9 +92,10 @@ def log_path(run_dir_or_mcap: Path | str) -> Path:
     return path / LOG_NAME if path.is_dir() else path
 
 
-def load(run_dir_or_mcap: Path | str) -> RunLog:
-    """Read a run log. Raises FileNotFoundError, or McapError if the file does not even hold an
-    MCAP header (not an MCAP file, or killed before its first flush)."""
+def load(run_dir_or_mcap: Path | str, channels: Collection[str] | None = None) -> RunLog:
+    """Read a run log (only ``channels``, if given: the others are not decoded). Raises
+    FileNotFoundError, or McapError if the file does not even hold an MCAP header (not an MCAP file,
+    or killed before its first flush)."""
     path = log_path(run_dir_or_mcap)
     topics: dict[int, str] = {}
     messages: dict[str, list[dict[str, Any]]] = {}
@@ -107,6 +109,8 @@ def load(run_dir_or_mcap: Path | str) -> RunLog:
             topic = topics.get(record.channel_id)
             if topic is None:
                 undecodable += 1
+                return
+            if channels is not None and topic not in channels:
                 return
             try:
                 message = json.loads(record.data)

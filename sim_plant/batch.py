@@ -8,6 +8,8 @@ the last CAN reference). The simulator's right-hand side and its RK4 loop are th
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 
 import numpy as np
@@ -102,6 +104,14 @@ class BatchPlant:
         value = np.where(np.isfinite(value), value, self.references.latest[robots, joints])
         value = np.clip(value, -self.params.joint_limit, self.params.joint_limit)
         self.references.push(self.t, (robots, joints), value)
+
+    def set_reference(self, robot: int, joint: int, angle: float) -> None:
+        """One joint's reference, as :meth:`set_references` treats it: the scalar path the emulated
+        modules use 450 times a second, without the broadcasting."""
+        if not math.isfinite(angle):
+            return  # the module keeps its last reference
+        limit = self.params.joint_limit
+        self.references.push(self.t, (robot, joint), min(max(float(angle), -limit), limit))
 
     def set_modes(self, mode: str, robots: object = slice(None), joints: object = slice(None)) -> None:
         if mode not in JOINT_MODES:

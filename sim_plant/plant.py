@@ -31,7 +31,7 @@ class Plant:
     def set_reference(self, joint: int, angle_rad: float) -> None:
         """The angle reference phi_i received by joint i's module (clamped to the joint limit; a value
         that is not finite is ignored, the module keeps its last reference)."""
-        self._batch.set_references(angle_rad, 0, self._joint_index(joint))
+        self._batch.set_reference(0, self._joint_index(joint), angle_rad)
 
     def set_mode(self, joint: int, mode: str) -> None:
         """"servo", "limp" (no torque) or "stuck" (locked at its present angle)."""

@@ -18,7 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mamba_hil.config.lab import QtmSpec, QtmTransform
 from mamba_hil.config.scenario import MocapSim
@@ -63,6 +62,13 @@ def _checked_pose(pose: object) -> tuple[float, float, float, float] | None:
         LOG.warning("QTM emulator: unusable head pose %r, sent as a lost body", pose)
         return None
     return values  # type: ignore[return-value]
+
+
+def _yaw_matrix(angle: float) -> np.ndarray:
+    """The rotation by ``angle`` (rad) about z: the body of a planar robot (a hundred a second, where
+    scipy's Rotation costs ten times as much)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
 
 
 @dataclass
@@ -221,7 +227,7 @@ class QtmServer:
         if pose is None or dropped:
             return None
         position_mm, heading = qtm_from_world(pose, self._spec.world_from_qtm)
-        rotation = Rotation.from_euler("z", math.degrees(heading) + noise_deg, degrees=True).as_matrix()
+        rotation = _yaw_matrix(heading + math.radians(noise_deg))
         position = position_mm + noise_mm
         return BodyPose((float(position[0]), float(position[1]), float(position[2])), rotation,
                         residual_mm=self._sim.position_noise_m * 1000.0)

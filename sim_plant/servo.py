@@ -42,7 +42,7 @@ class DelayedReference:
         if self.delay_s == 0.0:
             self.active[index] = value
         else:
-            self._pending.append((t + self.delay_s, index, np.copy(value)))
+            self._pending.append((t + self.delay_s, index, value if isinstance(value, float) else np.copy(value)))
 
     @property
     def pending(self) -> bool:

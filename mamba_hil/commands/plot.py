@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     path = runlog.log_path(args.run_dir)
     try:
-        log = runlog.load(path)
+        log = runlog.load(path, plots.CHANNELS)
     except FileNotFoundError:
         print(f"mamba-hil plot: no run log at {path}", file=sys.stderr)
         return 1
