@@ -200,9 +200,9 @@ class JointProtocol:
         return self._frame(self._references[node_id], values, ("AngleRef",))
 
     def encode_status(self, status: Status) -> can.Message:
-        unknown = status.faults - FAULT_NAMES
-        if unknown:
-            raise ValueError(f"unknown fault names {sorted(unknown)}")
+        faults = status.faults
+        if not faults <= FAULT_NAMES:
+            raise ValueError(f"unknown fault names {sorted(faults - FAULT_NAMES)}")
         values: dict[str, object] = {
             "Angle": float(status.angle),
             "Temperature": float(status.temperature_c),
@@ -212,7 +212,7 @@ class JointProtocol:
             "Sequence": status.sequence % 256,
         }
         for signal, fault in FAULT_SIGNALS.items():
-            values[signal] = int(fault in status.faults)
+            values[signal] = int(fault in faults)
         return self._frame(self._statuses[status.node_id], values, ("Angle", "Temperature"))
 
     def encode_group_enable(self, enable: bool) -> can.Message:

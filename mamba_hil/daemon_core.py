@@ -101,14 +101,23 @@ class DaemonCore:
 
     # ----- the tick --------------------------------------------------------------------------
     def _log_module_status(self, now: float) -> None:
-        """One /module_status message with every status frame received since the last one."""
+        """One /module_status message with every status frame received since the last one (columns:
+        half the size and the encoding time of one object per frame)."""
         received = self.bus.take_received()
         if received:
-            self.recorder.write(ch.MODULE_STATUS, {"t": now, "modules": [
-                {"node_id": st.node_id, "rx_t": st.last_seen, "sequence": st.sequence,
-                 "angle": ch.finite_or_none(st.angle), "temperature_c": ch.finite_or_none(st.temperature_c),
-                 "leak": st.leak, "faults": sorted(st.faults), "applied_counter": st.applied_counter}
-                for st in received]}, now)
+            self.recorder.write(ch.MODULE_STATUS, {
+                "t": now,
+                "node_id": [st.node_id for st in received],
+                "rx_t": [st.last_seen for st in received],
+                "sequence": [st.sequence for st in received],
+                "angle": [ch.finite_or_none(st.angle) for st in received],
+                "temperature_c": [ch.finite_or_none(st.temperature_c) for st in received],
+                "enabled": [st.enabled for st in received],
+                "mode": [st.mode for st in received],
+                "leak": [st.leak for st in received],
+                "faults": [sorted(st.faults) for st in received],
+                "applied_counter": [st.applied_counter for st in received],
+            }, now)
 
     def health(self) -> ModuleHealth:
         timeout = self.mission.scenario.control.module_timeout_s

@@ -126,26 +126,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     MODULE_STATUS: _object(
         "mamba_hil.ModuleStatus",
         {
+            # Every status frame received since the previous message; item k of each array is frame k.
             "t": _TIME,
-            "modules": {
-                "type": "array",
-                "description": "every status frame received since the previous message, one item per frame",
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "node_id": _INTEGER,
-                        "rx_t": {"type": "number", "description": "control time the frame was received, s"},
-                        "sequence": _INTEGER,
-                        "angle": _NUMBER_OR_NULL,
-                        "temperature_c": _NUMBER_OR_NULL,
-                        "leak": _BOOLEAN,
-                        "faults": {"type": "array", "items": _STRING},
-                        "applied_counter": _INTEGER_OR_NULL,
-                    },
-                    "required": ["node_id", "rx_t", "sequence", "angle", "temperature_c", "leak", "faults",
-                                 "applied_counter"],
-                },
-            },
+            "node_id": {"type": "array", "items": _INTEGER},
+            "rx_t": {"type": "array", "items": _NUMBER, "description": "control time each frame was received, s"},
+            "sequence": {"type": "array", "items": _INTEGER},
+            "angle": {"type": "array", "items": _NUMBER_OR_NULL},
+            "temperature_c": {"type": "array", "items": _NUMBER_OR_NULL},
+            "enabled": {"type": "array", "items": _BOOLEAN},
+            "mode": {"type": "array", "items": _STRING},
+            "leak": {"type": "array", "items": _BOOLEAN},
+            "faults": {"type": "array", "items": {"type": "array", "items": _STRING}},
+            "applied_counter": {"type": "array", "items": _INTEGER_OR_NULL},
         },
     ),
     FAULTS: _object(

@@ -72,6 +72,12 @@ def link_centers(params: PlantParams, theta: np.ndarray, p: np.ndarray) -> np.nd
     return np.stack((x, y), axis=-1)
 
 
+def head_center(params: PlantParams, theta: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The head link's centre (..., 2): the last row of :func:`link_centers`, without the others."""
+    row = _structure(params.n_links, params.half_length)[1][-1]
+    return np.stack((p[..., 0] - np.cos(theta) @ row, p[..., 1] - np.sin(theta) @ row), axis=-1)
+
+
 def link_velocities(params: PlantParams, theta: np.ndarray, dtheta: np.ndarray, dp: np.ndarray) -> np.ndarray:
     """Link centre velocities (..., N, 2)."""
     _, big_l, _ = _structure(params.n_links, params.half_length)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from mamba_hil.kinematics import LinkPoses, marker_from_head_center
+from sim_plant import dynamics
 from sim_plant.batch import BatchPlant
 from sim_plant.params import PlantParams
 
@@ -81,7 +82,7 @@ class Plant:
     def head_marker_pose(self) -> tuple[float, float, float, float]:
         """(x, y, z, heading) of the mocap body on the head link, as QTM would report it (SI, rad)."""
         heading = self.heading
-        head_center = self._batch.link_centers()[0, -1]
+        head_center = dynamics.head_center(self.params, self._batch.theta[0], self._batch.cm[0])
         x, y = marker_from_head_center(head_center, heading, self.params.head_marker_offset)
         return float(x), float(y), self.params.head_marker_height, heading
 

@@ -80,10 +80,11 @@ def test_lab_scenario_log_is_complete_and_consistent_with_the_rates(lab_run):
     assert log.count("/pose") == pytest.approx(span * pose_hz, rel=0.02)
     n_modules = len(mission.robot.modules)
     status_hz = mission.robot.can.status_rate_hz
-    statuses = [st for m in log.channel("/module_status") for st in m["modules"]]
-    assert len(statuses) == pytest.approx(span * status_hz * n_modules, rel=0.02)
-    for node in {st["node_id"] for st in statuses}:  # every frame logged: the sequence never skips
-        gaps = np.diff([st["sequence"] for st in statuses if st["node_id"] == node]) % 256
+    nodes = [n for m in log.channel("/module_status") for n in m["node_id"]]
+    sequences = [k for m in log.channel("/module_status") for k in m["sequence"]]
+    assert len(nodes) == len(sequences) == pytest.approx(span * status_hz * n_modules, rel=0.02)
+    for node in set(nodes):  # every frame logged: no module's sequence skips a number
+        gaps = np.diff([k for n, k in zip(nodes, sequences) if n == node]) % 256
         assert set(gaps) == {1}, node
     running = [m for m in log.channel("/state") if m["state"] in ("running", "stopped")]
     t_run, t_stop = running[0]["t"], running[-1]["t"]
