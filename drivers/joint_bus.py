@@ -156,8 +156,9 @@ class JointBus:
         self.stats.tx += 1
         return True
 
-    def send_references(self, phi: object, enable: bool = True) -> None:
-        """One reference frame to every module: ``phi`` (N-1 rad) to the horizontal ones, 0 to the vertical."""
+    def send_references(self, phi: object, enable: bool = True) -> list[float]:
+        """One reference frame to every module: ``phi`` (N-1 rad) to the horizontal ones, 0 to the vertical.
+        Returns the N-1 angles sent, after the sanitising."""
         angles, replaced, clamped = sanitize_references(phi, self.robot.n_joints, self.limit)
         self.stats.rejected_references += replaced
         self.stats.clamped_references += clamped
@@ -166,6 +167,7 @@ class JointBus:
             track.counter = (track.counter + 1) % 256
             angle = 0.0 if joint_index is None else angles[joint_index]
             self._send(self.protocol.encode_reference(node_id, angle, enable, track.counter))
+        return angles
 
     def send_enable_all(self, enable: bool) -> None:
         """The group frame: False is the emergency stop (all modules limp until enabled again)."""

@@ -81,7 +81,6 @@ class ControlLoop:
         self.control = s.control
         self.gait = s.gait
         self.n_joints = r.n_joints
-        self.n_vertical = sum(1 for m in r.modules if m.axis == "vertical")
         self.limit = r.joints.limit_rad
         self.max_rate = r.joints.max_rate_rad_s
         self.lifecycle = Lifecycle()
@@ -315,6 +314,4 @@ class ControlLoop:
             refs = clamp_references(self._refs + np.clip(target - self._refs, -step, step), self.limit)
         self._refs = refs
         self._last_tick = now
-        self.sink.write(ch.JOINT_REFS, {"t": now, "enable": True, "horizontal": refs.tolist(),
-                                        "vertical": [0.0] * self.n_vertical}, now)
         return JointCommand(refs, enable=True)

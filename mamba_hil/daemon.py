@@ -6,8 +6,10 @@ is stopped or aborted; then a run folder with the log, the summary and the plots
 process, or, with ``persist``, one run per ``arm`` command while the process holds the robot straight.
 
 Signals: SIGINT/SIGTERM ask for an orderly stop, a second one aborts to zero references at once.
-The tick schedule is phase-locked to the mocap stream (a slow, bounded slew of the deadlines), so the
-tick after a pose follows it closely: low pose-to-reference latency without breaking the period.
+The tick schedule is phase-locked to the mocap stream (aligned on the first poses, then a slow,
+bounded slew of the deadlines), so the tick after a pose follows it closely: low pose-to-reference
+latency without breaking the period. The joint bus is read while the loop waits for a deadline, so a
+burst of status frames does not stand between a pose and its references.
 """
 
 from __future__ import annotations
@@ -16,21 +18,27 @@ import asyncio
 import contextlib
 import gc
 import logging
+import math
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from mamba_hil import run_folder
 from mamba_hil.config import Mission
 from mamba_hil.daemon_core import DaemonCore
+from mamba_hil.precise_sleep import sleep_until
 from mamba_hil.samples import PoseSample
 
 LOG = logging.getLogger("mamba_hil.daemon")
 
 SPIN_S = 0.0015  # the last part of each wait is spent yielding to the event loop, not on its timer
-PHASE_TARGET_S = 0.0015  # wanted delay from a pose's arrival to the next tick: above the arrival jitter
+PHASE_TARGET_S = 0.0006  # wanted delay from a pose's arrival to the next tick: above the arrival jitter
 PHASE_SLEW_S = 0.0002  # largest shift of the schedule per pose: bounds the period jitter it adds
+PHASE_REACQUIRE_S = 1.0  # after a gap this long without poses, the next ones re-align the schedule at once
+PHASE_ACQUIRE_POSES = 3  # poses that align the schedule at once (each may make one period uneven)
+PHASE_GAIN = 0.3  # share of a pose's phase error corrected at once: averages the arrival jitter over a few poses
 OVERRUN_FRACTION = 0.1  # a tick starting later than this part of a period after its deadline overran it
 DRAIN_S = 0.2  # zero references keep going out this long after the stop
 
@@ -43,31 +51,45 @@ class DaemonResult:
 
 
 class PhaseLock:
-    """Shifts the tick schedule slowly towards 'shortly after each pose'."""
+    """Shifts the tick schedule towards 'shortly after each pose': at once on the first poses after
+    the schedule (re)started or after a gap of ``PHASE_REACQUIRE_S`` (the very first pose of a stream
+    is often late), then slowly, so the period stays steady."""
 
     def __init__(self, period: float) -> None:
         self.period = period
         self.shift = 0.0
+        self._last_arrival = -math.inf
+        self._acquired = 0  # poses aligned at once since the last reset
 
     def on_pose(self, arrival: float, next_deadline: float) -> None:
         error = (next_deadline - arrival - PHASE_TARGET_S) % self.period
         if error > self.period / 2:
             error -= self.period
-        self.shift = max(-PHASE_SLEW_S, min(PHASE_SLEW_S, -error))
+        if arrival - self._last_arrival > PHASE_REACQUIRE_S:
+            self._acquired = 0
+        self._last_arrival = arrival
+        if self._acquired < PHASE_ACQUIRE_POSES:
+            self._acquired += 1
+            self.shift = -error
+        else:
+            self.shift = max(-PHASE_SLEW_S, min(PHASE_SLEW_S, -PHASE_GAIN * error))
 
     def take(self) -> float:
         shift, self.shift = self.shift, 0.0
         return shift
 
+    def reset(self) -> None:
+        """The schedule started anew (or skipped periods): align it at the next poses."""
+        self.shift = 0.0
+        self._acquired = 0
 
-async def _sleep_until(deadline: float) -> None:
-    """The event loop's timers have millisecond resolution: spend the last part of the wait yielding
-    to the loop in a tight cycle, so the tick starts on time and poses arriving meanwhile are read."""
-    remaining = deadline - time.monotonic()
-    if remaining > SPIN_S:
-        await asyncio.sleep(remaining - SPIN_S)
-    while time.monotonic() < deadline:
-        await asyncio.sleep(0)
+
+async def _sleep_until(deadline: float, meanwhile: Callable[[], object]) -> None:
+    """Until the tick's deadline, reading the joint bus meanwhile (work off the tick's path)."""
+    await sleep_until(deadline, SPIN_S, meanwhile)
+    # One more turn: a pose written to the socket during the last one (the in-process sim) is read in
+    # this turn's I/O callbacks, which run after this task resumes: without it, it would wait a period.
+    await asyncio.sleep(0)
 
 
 class _Daemon:
@@ -92,8 +114,8 @@ class _Daemon:
 
     def on_pose(self, sample: PoseSample, source: str) -> None:
         if self.core is not None:
+            self.phase.on_pose(time.monotonic(), self.next_deadline)  # the arrival, before the guidance runs
             self.core.on_pose(sample, source)
-            self.phase.on_pose(time.monotonic(), self.next_deadline)
 
     def on_command(self, command) -> None:
         if self._running():
@@ -116,14 +138,16 @@ class _Daemon:
         """Call ``tick(start, last_start)`` on the deadline schedule until ``done()``."""
         last_start: float | None = None
         self.next_deadline = time.monotonic() + self.period
+        self.phase.reset()
         while not done():
-            await _sleep_until(self.next_deadline)
+            await _sleep_until(self.next_deadline, self.joint_bus.poll)
             start = time.monotonic()
             tick(start, last_start)
             last_start = start
             self.next_deadline += self.period + self.phase.take()
             if self.next_deadline < time.monotonic():  # missed whole periods: do not try to catch up
                 self.next_deadline = time.monotonic() + self.period
+                self.phase.reset()
 
     async def run_once(self, in_thread_finish: bool) -> DaemonResult:
         self.arm_requested.clear()  # an arm sent during the previous run's finish does not count twice

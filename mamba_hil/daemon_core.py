@@ -85,6 +85,7 @@ class DaemonCore:
         self.timing = TimingStats(1.0 / mission.scenario.control.rate_hz)
         bus.take_received()  # statuses from before this run (a persistent daemon between runs) are not its own
         self._pending_pose_arrival: float | None = None
+        self._vertical_refs = [0.0] * sum(1 for m in mission.robot.modules if m.axis == "vertical")
         self._ticks = 0
         self.last_command: JointCommand | None = None
 
@@ -126,13 +127,19 @@ class DaemonCore:
                             fresh)
 
     def tick(self, now: float) -> JointCommand:
-        self.bus.poll()
+        """One control period on the module status read so far: the runner reads the bus while it waits
+        for the deadline (``bus.poll``), and what came in the last moment is read here, after the
+        references are out, so that a burst of status frames never delays them."""
         command = self.loop.tick(now, self.health())
-        self.bus.send_references(command.horizontal, command.enable)
+        sent = self.bus.send_references(command.horizontal, command.enable)
         if self._pending_pose_arrival is not None:
             self.timing.latencies.append(self.clock() - self._pending_pose_arrival)
             self._pending_pose_arrival = None
-        self._log_module_status(now)  # bookkeeping after the references are out: off the latency path
+        # Bookkeeping after the references are out: off the latency path.
+        self.bus.poll()
+        self.recorder.write(ch.JOINT_REFS, {"t": now, "enable": command.enable, "horizontal": sent,
+                                            "vertical": self._vertical_refs}, now)
+        self._log_module_status(now)
         self.last_command = command
         self._ticks += 1
         if self.telemetry is not None and self._ticks % TELEMETRY_EVERY == 0:

@@ -129,6 +129,7 @@ async def field_run(
             await _deliver(lambda: received["n"])
             if on_tick is not None:
                 on_tick(clock.now, core, modules)
+            joint_bus.poll()  # what the real-time runner does while it waits for the deadline
             started = time.perf_counter()
             core.tick(clock.now)
             core.record_timing(clock.now, tick, time.perf_counter() - started, False)

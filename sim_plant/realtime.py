@@ -16,11 +16,14 @@ import time
 from dataclasses import dataclass
 
 from mamba_hil.config import Mission
+from mamba_hil.precise_sleep import sleep_until
 from sim_plant.closed_loop import make_plant
 from sim_plant.joint_modules import EmulatedModules
 from sim_plant.qtm_server import QtmServer
 
 LOG = logging.getLogger("sim_plant.realtime")
+
+FRAME_CLOCK_SPIN_S = 0.0012  # above the event loop's 1 ms timer slack: capture frames within ~0.1 ms of their time
 
 
 @dataclass
@@ -61,16 +64,15 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
     try:
         while not stop.is_set() and (duration_s is None or plant.t < duration_s):
             plant.step(substeps)
-            server.publish(plant.t, plant.head_marker_pose())
             modules.tick(plant.t)
+            server.publish(plant.t, plant.head_marker_pose())  # last: nothing of ours delays the pose's reading
             stats.frames += 1
             k += 1
             deadline = start + k * period
             lag = time.monotonic() - deadline
             if lag > period:
                 stats.late_steps += 1
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(stop.wait(), timeout=max(0.0, deadline - time.monotonic()))
+            await sleep_until(deadline, FRAME_CLOCK_SPIN_S)  # frames on time, as QTM's camera clock sends them
     finally:
         stats.sim_time_s = plant.t
         for sig in installed:

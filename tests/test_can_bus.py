@@ -200,12 +200,16 @@ anything = st.one_of(
 @given(anything, st.booleans())
 def test_references_on_the_wire_are_always_within_the_limit(rig, phi, enable):
     bus, peer, _ = rig
-    bus.send_references(phi, enable=enable)
+    sent = bus.send_references(phi, enable=enable)
     frames = drain(peer)
-    assert len(frames) == len(ROBOT.modules)
+    assert len(frames) == len(ROBOT.modules) and len(sent) == ROBOT.n_joints
+    on_wire = {}
     for msg in frames:
         angle = DB.decode_message(msg.arbitration_id, msg.data)["AngleRef"]
         assert math.isfinite(angle) and abs(angle) <= LIMIT + LSB / 2
+        on_wire[msg.arbitration_id] = angle
+    for module in ROBOT.horizontal_modules():  # what send_references says it sent (and the log records) went out
+        assert on_wire[bus.protocol.reference_id(module.node_id)] == pytest.approx(sent[module.joint - 1], abs=LSB / 2)
 
 
 def test_sanitize_references_counts_what_it_replaces():
