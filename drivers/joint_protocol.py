@@ -140,6 +140,7 @@ class JointProtocol:
             self._by_id[message.frame_id] = ("reference", node, message)
         for node, message in self._statuses.items():
             self._by_id[message.frame_id] = ("status", node, message)
+        self._lengths = {frame_id: entry[2].length for frame_id, entry in self._by_id.items()}
         # (signal, low, high) per frame ID from the DBC: what cantools' strict mode checks, at a fraction
         # of its cost. On decode only the signals whose bit field can hold a value outside the range
         # need a look; on encode the signals given as numbers (flags and counters are built in range).
@@ -231,10 +232,11 @@ class JointProtocol:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
             raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: not a classic data frame")
         data = bytes(msg.data)
-        if len(data) != message.length:
-            raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {len(data)} bytes, expected {message.length}")
+        length = self._lengths[msg.arbitration_id]
+        if len(data) != length:
+            raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {len(data)} bytes, expected {length}")
         try:
-            values = message.decode(data, decode_choices=False)
+            values = message.decode_simple(data, decode_choices=False)  # a DBC defines no container messages
         except Exception as exc:  # cantools raises several types for bad payloads
             raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {exc}") from None
         for name, low, high in self._decode_ranges[message.frame_id]:
