@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Benchmarks of the daemon: the lockstep field run, and the real-time loop beside the plant.
 
-    python3 tools/bench/daemon.py lockstep [--scenario FILE]       # wall time, sim/wall ratio
+    python3 tools/bench/daemon.py lockstep [--scenario FILE] [--repeat N]   # wall time, sim/wall ratio
     python3 tools/bench/daemon.py realtime --bus inprocess          # run --with-sim (one process)
     tools/vcan-run -- python3 tools/bench/daemon.py realtime --bus vcan   # sim and run, two processes
 
@@ -33,16 +33,31 @@ def machine() -> dict:
             "kernel": platform.release(), "load_avg": os.getloadavg()}
 
 
-def lockstep(scenario: Path) -> dict:
+def calibration() -> float:
+    """Seconds for a fixed piece of the daemon's own work (20,000 status frames encoded and decoded with
+    the DBC): the shared VM's speed varies by half over an hour, so figures are compared through this."""
+    from drivers.joint_protocol import JointProtocol, Status
+
+    protocol = JointProtocol()
+    status = Status(min(protocol.node_ids), 0.1, 25.0, 3, True, "tracking", frozenset(), 5)
+    start = time.process_time()
+    for _ in range(20_000):
+        protocol.decode(protocol.encode_status(status))
+    return round(time.process_time() - start, 3)
+
+
+def lockstep(scenario: Path, repeat: int) -> dict:
     from sim_plant.lockstep import field_run
 
-    with tempfile.TemporaryDirectory() as out:
-        start = time.perf_counter()
-        result = asyncio.run(field_run(load_mission(scenario), Path(out)))
-        wall = time.perf_counter() - start
+    walls = []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as out:
+            start = time.perf_counter()
+            result = asyncio.run(field_run(load_mission(scenario), Path(out)))
+            walls.append(time.perf_counter() - start)
     s = result.summary
-    return {"scenario": scenario.name, "sim_time_s": s["sim_time_s"], "wall_time_s": round(wall, 2),
-            "sim_wall_ratio": round(s["sim_time_s"] / wall, 2), "r_s_violated": s["r_s_violated"]}
+    return {"scenario": scenario.name, "sim_time_s": s["sim_time_s"], "wall_time_s": [round(w, 2) for w in walls],
+            "sim_wall_ratio": [round(s["sim_time_s"] / w, 2) for w in walls], "r_s_violated": s["r_s_violated"]}
 
 
 def free_port() -> int:
@@ -84,10 +99,13 @@ def main() -> int:
     p.add_argument("--scenario", type=Path, default=None)
     p.add_argument("--bus", choices=("inprocess", "vcan"), default="inprocess")
     p.add_argument("--seconds", type=float, default=60.0, help="realtime: how long the daemon runs")
+    p.add_argument("--repeat", type=int, default=1, help="lockstep: runs, one after the other")
     a = p.parse_args()
     scenario = a.scenario or CONFIG_DIR / "scenarios" / ("fig7.yaml" if a.kind == "lockstep" else "hil_short.yaml")
-    figures = lockstep(scenario) if a.kind == "lockstep" else realtime(scenario, a.bus, a.seconds)
-    print(json.dumps({"benchmark": a.kind, **figures, "machine": machine()}, indent=1))
+    before = calibration()
+    figures = lockstep(scenario, a.repeat) if a.kind == "lockstep" else realtime(scenario, a.bus, a.seconds)
+    print(json.dumps({"benchmark": a.kind, **figures, "calibration_s": [before, calibration()], "machine": machine()},
+                     indent=1))
     return 0
 
 
