@@ -1,5 +1,6 @@
 """Every invalid, missing or unknown config field gives one clear error naming the file and the field."""
 
+import os
 import subprocess
 import sys
 
@@ -8,6 +9,7 @@ import yaml
 
 from mamba_hil.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
 from mamba_hil.config.lab import LabConfig
+from mamba_hil.config.loader import MAX_CONFIG_BYTES
 from mamba_hil.config.robot import RobotConfig
 from mamba_hil.config.scenario import ScenarioConfig
 
@@ -201,6 +203,28 @@ def test_broken_yaml_and_missing_files(tmp_path):
     f.write_text("- just\n- a list\n")
     with pytest.raises(ConfigError, match="mapping"):
         load_mission(f)
+
+
+@pytest.mark.parametrize("kind", ["device", "directory", "fifo", "huge file"])
+def test_a_config_path_that_is_no_config_file_is_refused_without_reading_it_through(tmp_path, kind):
+    data = scenario_data()
+    if kind == "device":
+        data["robot"] = "/dev/zero"  # would be read forever
+        words = "not a regular file"
+    elif kind == "directory":
+        data["robot"] = str(tmp_path)
+        words = "not a regular file"
+    elif kind == "fifo":
+        os.mkfifo(tmp_path / "pipe.yaml")  # opening it would wait for a writer
+        data["robot"] = str(tmp_path / "pipe.yaml")
+        words = "not a regular file"
+    else:
+        (tmp_path / "huge.yaml").write_bytes(b"# " + b"x" * MAX_CONFIG_BYTES + b"\n")
+        data["robot"] = str(tmp_path / "huge.yaml")
+        words = "larger than"
+    with pytest.raises(ConfigError) as exc:
+        load_mission(write(tmp_path, "s.yaml", data))
+    assert words in exc.value.message and exc.value.file == data["robot"]
 
 
 def test_degrees_in_yaml_radians_inside():

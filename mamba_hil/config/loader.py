@@ -18,6 +18,7 @@ Model = TypeVar("Model", bound=BaseModel)
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 DEFAULT_SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"
+MAX_CONFIG_BYTES = 1024 * 1024  # the largest config file read; the project's are a few KiB
 
 
 def _field_path(loc: tuple[object, ...]) -> str:
@@ -37,12 +38,26 @@ class MissingFile(ConfigError):
 
 
 def read_yaml(path: Path) -> dict:
-    """The top-level mapping of a YAML file; a ConfigError for anything else."""
+    """The top-level mapping of a YAML file; a ConfigError for anything else (also for a device, a
+    pipe or a file over MAX_CONFIG_BYTES: a config named by mistake is refused, never read without end)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        regular = path.is_file()
+        if regular:
+            with open(path, "rb") as stream:
+                raw = stream.read(MAX_CONFIG_BYTES + 1)
+        elif not path.exists():
+            raise FileNotFoundError(path)
     except FileNotFoundError:
         raise MissingFile(path, "", "file not found") from None
-    except (OSError, ValueError) as exc:  # ValueError: not UTF-8, or a NUL in the path
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+        raise ConfigError(path, "", f"cannot read: {exc}") from None
+    if not regular:
+        raise ConfigError(path, "", "not a regular file")
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(path, "", f"larger than {MAX_CONFIG_BYTES // 1024} KiB: not a config file")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
         raise ConfigError(path, "", f"cannot read: {exc}") from None
     try:
         data = yaml.safe_load(text)
