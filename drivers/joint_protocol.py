@@ -141,17 +141,17 @@ class JointProtocol:
         for node, message in self._statuses.items():
             self._by_id[message.frame_id] = ("status", node, message)
         self._lengths = {frame_id: entry[2].length for frame_id, entry in self._by_id.items()}
-        # (signal, low, high) per frame ID from the DBC: what cantools' strict mode checks, at a fraction
+        # The DBC's signal ranges per frame ID: what cantools' strict mode checks, at a fraction
         # of its cost. On decode only the signals whose bit field can hold a value outside the range
         # need a look; on encode the signals given as numbers (flags and counters are built in range).
-        self._ranges: dict[int, dict[str, tuple[float, float]]] = {
-            message.frame_id: {s.name: (-math.inf if s.minimum is None else float(s.minimum),
-                                        math.inf if s.maximum is None else float(s.maximum)) for s in message.signals}
-            for message in self.db.messages}
-        self._decode_ranges: dict[int, tuple[tuple[str, float, float], ...]] = {
-            message.frame_id: tuple((s.name, *self._ranges[message.frame_id][s.name]) for s in message.signals
-                                    if not _field_within(s, *self._ranges[message.frame_id][s.name]))
-            for message in self.db.messages}
+        self._ranges: dict[int, dict[str, tuple[float, float]]] = {}
+        self._decode_ranges: dict[int, tuple[tuple[str, float, float], ...]] = {}
+        for message in self.db.messages:
+            ranges = {s.name: (-math.inf if s.minimum is None else float(s.minimum),
+                               math.inf if s.maximum is None else float(s.maximum)) for s in message.signals}
+            self._ranges[message.frame_id] = ranges
+            self._decode_ranges[message.frame_id] = tuple(
+                (s.name, *ranges[s.name]) for s in message.signals if not _field_within(s, *ranges[s.name]))
         mode_signal = next(iter(self._statuses.values())).get_signal_by_name("Mode")
         self._mode_names: dict[int, str] = {int(k): str(v) for k, v in mode_signal.choices.items()}
         self._mode_values = {name: value for value, name in self._mode_names.items()}
