@@ -207,6 +207,19 @@ class _CheckedProtocol(QTMProtocol):
                 future.set_exception(ConnectionError("QTM connection lost"))
 
 
+def _raise_if_cancelling() -> None:
+    """Honour a cancellation that an ``asyncio.wait_for`` swallowed.
+
+    Python 3.11's ``wait_for`` returns its result instead of raising when the cancellation lands
+    just as the awaited reply arrives, and qtm-rt wraps every command in one. The task stays marked
+    as cancelling, so checking that keeps ``stop()`` from waiting for ever on a supervisor that
+    carried on.
+    """
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
+
+
 @dataclass
 class _Session:
     """One connection and what the stream on it has shown so far."""
@@ -275,7 +288,8 @@ class QtmMocap:
         session, self._session = self._session, None
         if session is not None:
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(session.connection.stream_frames_stop(), self._timeout_s)
+                async with asyncio.timeout(self._timeout_s):
+                    await session.connection.stream_frames_stop()
             with contextlib.suppress(Exception):
                 session.connection.disconnect()
 
@@ -283,6 +297,7 @@ class QtmMocap:
 
     async def _supervise(self) -> None:
         while True:
+            _raise_if_cancelling()
             if self._session is not None:
                 await self._session.lost.wait()
                 with contextlib.suppress(Exception):
@@ -308,14 +323,15 @@ class QtmMocap:
             )
 
         try:
-            transport, protocol = await asyncio.wait_for(
-                loop.create_connection(factory, spec.host, spec.port), self._timeout_s
-            )
-        except (OSError, asyncio.TimeoutError) as exc:
+            async with asyncio.timeout(self._timeout_s):
+                transport, protocol = await loop.create_connection(factory, spec.host, spec.port)
+        except (OSError, TimeoutError) as exc:
             LOG.warning("QTM at %s:%d not reachable: %s", spec.host, spec.port, exc)
             return False
         try:
-            await asyncio.wait_for(self._set_up(protocol, lost), self._timeout_s)
+            async with asyncio.timeout(self._timeout_s):
+                await self._set_up(protocol, lost)
+            _raise_if_cancelling()
         except asyncio.CancelledError:
             self._session = None
             transport.abort()

@@ -174,8 +174,9 @@ class QtmServer:
     async def stop(self) -> None:
         """Say goodbye as QTM does (event QTM shutting down), then close everything."""
         self.emit_event(Event.QTM_SHUTTING_DOWN)
-        with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(self.drain(), timeout=1.0)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(1.0):
+                await self.drain()
         await self.set_available(False)
         if self._udp is not None:
             self._udp.close()

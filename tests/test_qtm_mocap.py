@@ -28,7 +28,11 @@ def spec(port: int = 0, **changes) -> QtmSpec:
 
 
 def run(coro):
-    return asyncio.run(asyncio.wait_for(coro, timeout=30))
+    async def bounded():
+        async with asyncio.timeout(30):
+            return await coro
+
+    return asyncio.run(bounded())
 
 
 async def until(predicate) -> None:
@@ -351,10 +355,35 @@ def test_garbage_from_a_server_never_crashes_the_driver() -> None:
         fake.send(frame(1))  # a new connection may number frames afresh
         await until(lambda: samples[-1].frame == 1)
         fake.send(HEADER.pack(0xFFFFFFF0, 3))  # a size qtm-rt would wait and buffer for
-        await until(lambda: fake.streaming == 3)
-        assert mocap.stats.reconnects == 2
+        await until(lambda: mocap.stats.reconnects == 2)  # counted once the new stream is set up
+        assert fake.streaming == 3
         assert mocap.stats.rejected == stats.rejected + 2
         await mocap.stop()
+        await fake.stop()
+
+    run(scenario())
+
+
+def test_stop_ends_the_driver_even_when_wait_for_swallows_the_cancellation() -> None:
+    """Python 3.11's ``wait_for`` (qtm-rt wraps every command in one) returns its result instead of
+    raising when a cancellation lands with the reply. The driver must stop all the same."""
+    async def scenario():
+        fake = ScriptedQtm()
+        mocap = QtmMocap(spec(await fake.start()), lambda sample: None)
+        await mocap.start()
+        replies: list[asyncio.Future] = []
+
+        async def open_session() -> bool:  # a reconnection whose reply is awaited as qtm-rt does
+            replies.append(asyncio.get_running_loop().create_future())
+            return await asyncio.wait_for(replies[-1], timeout=3600)
+
+        mocap._open_session = open_session
+        fake.writers[-1].transport.abort()  # the connection drops; the supervisor reconnects
+        await until(lambda: replies)
+        replies[-1].set_result(True)  # the reply lands ...
+        async with asyncio.timeout(5):
+            await mocap.stop()  # ... in the same loop step as stop()'s cancellation
+        assert len(replies) == 1 and mocap.stats.reconnects == 1  # the swallow did happen
         await fake.stop()
 
     run(scenario())

@@ -116,7 +116,7 @@ def test_a_size_field_larger_than_the_data_makes_the_driver_hang_up_and_reconnec
         fake.send(frame(2))  # ... so this frame disappears into it, and nothing more comes
         await until(lambda: fake.streaming == 2)
         fake.send(frame(3))
-        await until(lambda: bool(samples))
+        await until(lambda: samples and mocap.stats.reconnects > 0)  # a frame may beat the count
         assert [s.frame for s in samples] == [3] and mocap.stats.reconnects == 1 and mocap.stats.rejected == 1
         await mocap.stop()
         await fake.stop()
@@ -135,7 +135,7 @@ def test_frame_numbers_that_stop_increasing_make_the_driver_reconnect():
             fake.send(frame(40))  # going backwards, again and again
         await until(lambda: fake.streaming == 2)
         fake.send(frame(60))
-        await until(lambda: samples[-1].frame == 60)
+        await until(lambda: samples[-1].frame == 60 and mocap.stats.reconnects > 0)
         assert [s.frame for s in samples] == [50, 60]
         assert mocap.stats.rejected == STALE_LIMIT and mocap.stats.reconnects == 1
         await mocap.stop()

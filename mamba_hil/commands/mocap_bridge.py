@@ -70,8 +70,9 @@ async def bridge(lab: LabConfig, duration_s: float | None) -> int:
         state = "streaming" if mocap.connected else "not reachable yet, retrying"
         print(f"mocap-bridge: QTM {lab.qtm.host}:{lab.qtm.port} body {lab.qtm.body} ({state})"
               f" -> zenoh {link.keys.pose}", flush=True)
-        with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(stop.wait(), duration_s)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(duration_s):
+                await stop.wait()
     finally:
         await mocap.stop()
         link.close()
