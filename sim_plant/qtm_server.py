@@ -96,6 +96,7 @@ class _Stream:
 class _Client:
     def __init__(self, writer: asyncio.StreamWriter) -> None:
         self.writer = writer
+        self.handler = asyncio.current_task()  # the connection's _serve task
         self.version = (1, 25)
         self.stream: _Stream | None = None
         peer = writer.get_extra_info("peername")
@@ -165,11 +166,16 @@ class QtmServer:
         server, self._server = self._server, None
         if server is not None:
             server.close()
-        for client in list(self._clients):
+        clients = list(self._clients)
+        for client in clients:
             client.writer.transport.abort()
         self._clients.clear()
         if server is not None:
             await server.wait_closed()
+        # Let each connection's handler see its abort and end, rather than be cancelled later by
+        # the event loop's shutdown (which Python 3.11's streams report with a traceback).
+        handlers = [c.handler for c in clients if c.handler not in (None, asyncio.current_task())]
+        await asyncio.gather(*handlers, return_exceptions=True)
 
     async def stop(self) -> None:
         """Say goodbye as QTM does (event QTM shutting down), then close everything."""

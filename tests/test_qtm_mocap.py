@@ -8,6 +8,7 @@ import struct
 
 import pytest
 
+from asyncio_support import run, until
 from drivers.qtm_mocap import QtmMocap, components_fit
 from mamba_hil.angles import wrap
 from mamba_hil.config import ConfigError
@@ -27,17 +28,6 @@ def spec(port: int = 0, **changes) -> QtmSpec:
     return base.model_copy(update={"port": port})
 
 
-def run(coro):
-    async def bounded():
-        async with asyncio.timeout(30):
-            return await coro
-
-    return asyncio.run(bounded())
-
-
-async def until(predicate) -> None:
-    while not predicate():
-        await asyncio.sleep(0.002)
 
 
 def pose_at(k: int) -> tuple[float, float, float, float]:

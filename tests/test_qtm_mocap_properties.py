@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from drivers.qtm_mocap import MAX_POSITION_MM, STALE_LIMIT, QtmMocap
 from mamba_hil.samples import PoseSample
-from test_qtm_mocap import HEADER, TRANSFORM, ScriptedQtm, frame, raw_packet, run, spec, until
+from asyncio_support import run, until
+from test_qtm_mocap import HEADER, TRANSFORM, ScriptedQtm, frame, raw_packet, spec
 
 LIMIT_M = MAX_POSITION_MM / 1000.0 * math.sqrt(3) + math.dist((0, 0, 0), TRANSFORM.translation_m)
 FIRST_FRAME = 1000  # the frames the test sends are numbered from here

@@ -14,9 +14,11 @@ import pytest
 import qtm_rt
 from qtm_rt.packet import QRTEvent, QRTPacket
 
+from asyncio_support import run
 from mamba_hil.angles import wrap
 from mamba_hil.config.lab import QtmSpec, QtmTransform
 from mamba_hil.config.scenario import MocapSim
+from sim_plant import qtm_codec as codec
 from sim_plant.qtm_codec import Event
 from sim_plant.qtm_server import QtmServer
 
@@ -27,10 +29,6 @@ TRANSFORM = QtmTransform(translation_m=(2.0, -1.0, 0.4), yaw_deg=-60.0)
 
 def spec(**changes) -> QtmSpec:
     return QtmSpec(world_from_qtm=TRANSFORM, **changes).model_copy(update={"port": 0})
-
-
-def run(coro):
-    return asyncio.run(asyncio.wait_for(coro, timeout=30))
 
 
 def pose_at(k: int) -> tuple[float, float, float, float]:
@@ -389,5 +387,24 @@ def test_garbage_from_a_client_drops_only_that_client() -> None:
         assert await good.command("Version 1.25") == (COMMAND, b"Version set to 1.25\0")
         good.close()
         await server.stop()
+
+    run(scenario())
+
+
+def test_stop_leaves_no_connection_handler_running() -> None:
+    """Clients still connected at stop(): their handlers end with it, none is left for the event
+    loop's shutdown to cancel (which Python 3.11's streams report with a traceback)."""
+    async def scenario():
+        server = QtmServer(spec(), MocapSim())
+        await server.start()
+        clients = [await RawClient.connect(server.port) for _ in range(3)]
+        for client in clients:
+            await client.read()  # the welcome: the server's handler is running
+        await server.stop()
+        assert [t for t in asyncio.all_tasks() if t is not asyncio.current_task()] == []
+        for client in clients:  # each client got QTM's goodbye, then the end of the stream
+            assert await client.reader.read() == codec.event(Event.QTM_SHUTTING_DOWN)
+            assert client.reader.at_eof()
+            client.close()
 
     run(scenario())
