@@ -9,8 +9,8 @@ turns out unusable. Nothing a server sends can raise out of the driver.
 What reaches ``on_pose``: one sample per frame whose header passes the checks (the component
 asked for, the body in it, timestamp >= 0, frame number and timestamp increasing within the
 connection, not a repeat of the last frame delivered). A lost body (NaN) gives an invalid sample
-(``stats.invalid``); a pose that is not finite, absurdly far or not a rotation gives an invalid
-sample too and counts in ``stats.rejected``. Frames failing the header checks, and packets that
+(``stats.invalid``); a pose that is not finite, absurdly far or not a rotation, or whose residual
+is negative or not finite, gives an invalid sample too and counts in ``stats.rejected``. Frames failing the header checks, and packets that
 cannot be decoded, count in ``stats.rejected`` and are not delivered. Frame tracking starts afresh
 on every connection and after QTM's Connected / CaptureStarted / RTfromFileStarted events, since
 QTM numbers frames anew then.
@@ -416,9 +416,10 @@ class QtmMocap:
             stats.invalid += 1
             return PoseSample.invalid(t, frame)
         heading = heading_from_euler(*rotation) if session.euler else heading_from_matrix(rotation.matrix)
+        # A residual is a mean marker distance: finite and >= 0 for a tracked body.
         if not all(math.isfinite(v) for v in values) or not math.isfinite(heading) or max(
             abs(v) for v in position
-        ) > MAX_POSITION_MM:
+        ) > MAX_POSITION_MM or not 0.0 <= residual.residual < math.inf:
             stats.rejected += 1
             return PoseSample.invalid(t, frame)
         x, y, z, heading_world = world_from_qtm(tuple(position), heading, self._spec.world_from_qtm)

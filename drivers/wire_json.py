@@ -122,6 +122,8 @@ def decode_pose(payload: bytes) -> PoseSample:
     x, y, heading = (_number(data, k, nullable=not valid) for k in ("x", "y", "heading"))
     z = _number(data, "z", nullable=True)
     residual = _number(data, "residual", nullable=True)
+    if residual < 0.0:  # a mean marker distance (False for NaN, i.e. null)
+        raise WireError("'residual' must be >= 0 or null")
     return PoseSample(t, frame, x, y, z, heading, valid=valid, residual=residual)
 
 

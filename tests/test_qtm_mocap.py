@@ -253,9 +253,9 @@ class ScriptedQtm:
 
 
 def frame(number: int, position=(100.0, 200.0, 50.0), yaw_deg: float = 30.0, timestamp: int | None = None,
-          kind: Component = Component.SIXD_EULER_RES) -> bytes:
+          kind: Component = Component.SIXD_EULER_RES, residual_mm: float = 1.0) -> bytes:
     rotation = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
-    body = BodyPose(position, rotation, residual_mm=1.0)
+    body = BodyPose(position, rotation, residual_mm=residual_mm)
     ts = 10_000 * number if timestamp is None else timestamp
     return codec.data(ts, number, [codec.sixd_component(kind, [body])])
 
@@ -307,6 +307,8 @@ GARBAGE = [
 BAD_POSES = [
     lambda n: frame(n, position=(math.inf, 0.0, 0.0)),
     lambda n: frame(n, position=(3e7, 0.0, 0.0)),  # 30 km away
+    lambda n: frame(n, residual_mm=math.inf),
+    lambda n: frame(n, residual_mm=-1.0),  # a residual is a distance
 ]
 
 
@@ -338,7 +340,7 @@ def test_garbage_from_a_server_never_crashes_the_driver() -> None:
         await until(lambda: samples[-1].frame == n + 2)
         assert [s.frame for s in samples[-2:]] == [n + 1, n + 2]
         stats = mocap.stats
-        assert stats.rejected == sum(rejected for _, rejected in GARBAGE) + 2 + 2 + 2
+        assert stats.rejected == sum(rejected for _, rejected in GARBAGE) + len(BAD_POSES) + 2 + 2
 
         fake.send(HEADER.pack(0, 1))  # a size of 0 makes qtm-rt's own receiver spin forever
         await until(lambda: fake.streaming == 2)  # the driver hung up and came back

@@ -30,7 +30,7 @@ maybe_nan = st.one_of(finite, st.just(math.nan))
 
 
 @given(t=finite, frame=st.integers(0, 2**63 - 1), x=finite, y=finite, z=maybe_nan,
-       heading=finite, residual=maybe_nan)
+       heading=finite, residual=st.one_of(st.floats(min_value=0.0, allow_infinity=False), st.just(math.nan)))
 def test_valid_pose_round_trips_exactly(t, frame, x, y, z, heading, residual):
     sample = PoseSample(t, frame, x, y, z, heading, valid=True, residual=residual)
     assert pose_fields(decode_pose(encode_pose(sample))) == pose_fields(sample)
@@ -63,6 +63,8 @@ GOOD_POSE = {"t": 1.0, "frame": 7, "x": 0.5, "y": -0.5, "z": 0.0, "heading": 0.1
     {"valid": 1},
     {"y": 10**400},              # beyond float range
     {"speed": 1.0},              # unknown field
+    {"residual": -0.001},        # a residual is a distance
+    {"residual": "0.1"},
 ])
 def test_malformed_pose_fields_are_refused(change):
     with pytest.raises(WireError):
