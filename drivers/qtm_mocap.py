@@ -10,10 +10,10 @@ What reaches ``on_pose``: one sample per frame whose header passes the checks (t
 asked for, the body in it, timestamp >= 0, frame number and timestamp increasing within the
 connection, not a repeat of the last frame delivered). A lost body (NaN) gives an invalid sample
 (``stats.invalid``); a pose that is not finite, absurdly far or not a rotation, or whose residual
-is negative or not finite, gives an invalid sample too and counts in ``stats.rejected``. Frames failing the header checks, and packets that
-cannot be decoded, count in ``stats.rejected`` and are not delivered. Frame tracking starts afresh
-on every connection and after QTM's Connected / CaptureStarted / RTfromFileStarted events, since
-QTM numbers frames anew then.
+is negative or not finite, gives an invalid sample too and counts in ``stats.rejected``. Frames
+failing the header checks, and packets that cannot be decoded, count in ``stats.rejected`` and are
+not delivered. Frame tracking starts afresh on every connection and after QTM's Connected /
+CaptureStarted / RTfromFileStarted events, since QTM numbers frames anew then.
 """
 
 from __future__ import annotations
