@@ -13,7 +13,8 @@ Guarantees checked on every input:
 - every Data packet is accounted for: delivered valid, counted ``invalid`` or counted ``rejected``
   (and ``rejected`` counts nothing else but bad packets, the broken framing and the stall);
 - every sample delivered has frame numbers and timestamps increasing (afresh after QTM's restart
-  events), and a valid one is finite, within 10 km of the lab origin, heading within [-pi, pi].
+  events), and a valid one is finite, within 10 km of the lab origin, heading within [-pi, pi],
+  with a finite residual >= 0.
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ def check_sample(sample: PoseSample) -> None:
         assert all(math.isfinite(v) for v in values), sample
         assert math.dist((0, 0, 0), (sample.x, sample.y, sample.z)) <= LIMIT_M, sample
         assert -math.pi <= sample.heading <= math.pi, sample
+        assert 0.0 <= sample.residual < math.inf, sample
     else:
         assert math.isnan(sample.x) and math.isnan(sample.heading), sample
 

@@ -4,7 +4,8 @@ One input is a selector byte (mod 3: pose, command, telemetry) and the payload. 
 on every input:
 
 - a decoder returns a value or raises ``WireError`` (one line), nothing else;
-- a decoded pose has a frame in [0, 2**63) and a finite time; a valid one a finite x, y and heading;
+- a decoded pose has a frame in [0, 2**63), a finite time and a residual >= 0 or none; a valid one a
+  finite x, y and heading;
   it encodes and decodes back to the same fields;
 - a decoded command is a known name with an id of 1..256 characters or none, at most 16 arguments
   with lower-case identifier names and finite or text values; it round-trips;
@@ -50,6 +51,7 @@ def check_pose(sample: PoseSample) -> None:
         assert all(math.isfinite(v) for v in (sample.x, sample.y, sample.heading)), sample
     for v in (sample.z, sample.residual):
         assert not math.isinf(v)
+    assert not sample.residual < 0.0, sample
     assert _fields(decode_pose(encode_pose(sample))) == _fields(sample)
 
 
