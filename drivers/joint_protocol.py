@@ -135,12 +135,13 @@ class JointProtocol:
                 self._references[int(message.name.removeprefix(REFERENCE_PREFIX))] = message
             elif message.name.startswith(STATUS_PREFIX):
                 self._statuses[int(message.name.removeprefix(STATUS_PREFIX))] = message
-        self._by_id: dict[int, tuple[str, int, Message]] = {self.group_enable.frame_id: ("group", 0, self.group_enable)}
+        # frame ID -> (kind, node, message, its length: a plain field here, a property in cantools)
+        self._by_id: dict[int, tuple[str, int, Message, int]] = {
+            self.group_enable.frame_id: ("group", 0, self.group_enable, self.group_enable.length)}
         for node, message in self._references.items():
-            self._by_id[message.frame_id] = ("reference", node, message)
+            self._by_id[message.frame_id] = ("reference", node, message, message.length)
         for node, message in self._statuses.items():
-            self._by_id[message.frame_id] = ("status", node, message)
-        self._lengths = {frame_id: entry[2].length for frame_id, entry in self._by_id.items()}
+            self._by_id[message.frame_id] = ("status", node, message, message.length)
         # The DBC's signal ranges per frame ID: what cantools' strict mode checks, at a fraction
         # of its cost. On decode only the signals whose bit field can hold a value outside the range
         # need a look; on encode the signals given as numbers (flags and counters are built in range).
@@ -228,11 +229,10 @@ class JointProtocol:
         entry = self._by_id.get(msg.arbitration_id)
         if entry is None:
             raise UnknownFrame(f"ID 0x{msg.arbitration_id:03X}")
-        kind, node, message = entry
+        kind, node, message, length = entry
         if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
             raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: not a classic data frame")
         data = bytes(msg.data)
-        length = self._lengths[msg.arbitration_id]
         if len(data) != length:
             raise MalformedFrame(f"ID 0x{msg.arbitration_id:03X}: {len(data)} bytes, expected {length}")
         try:
