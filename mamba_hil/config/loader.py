@@ -49,7 +49,7 @@ def read_yaml(path: Path) -> dict:
             raise FileNotFoundError(path)
     except FileNotFoundError:
         raise MissingFile(path, "", "file not found") from None
-    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+    except OSError as exc:  # e.g. a name too long, no permission (is_file() is False for a NUL in the path)
         raise ConfigError(path, "", f"cannot read: {exc}") from None
     if not regular:
         raise ConfigError(path, "", "not a regular file")
