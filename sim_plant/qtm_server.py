@@ -174,7 +174,7 @@ class QtmServer:
             await server.wait_closed()
         # Let each connection's handler see its abort and end, rather than be cancelled later by
         # the event loop's shutdown (which Python 3.11's streams report with a traceback).
-        handlers = [c.handler for c in clients if c.handler not in (None, asyncio.current_task())]
+        handlers = [c.handler for c in clients if c.handler is not asyncio.current_task()]
         await asyncio.gather(*handlers, return_exceptions=True)
 
     async def stop(self) -> None:

@@ -9,6 +9,7 @@ import threading
 
 import pytest
 
+from asyncio_support import run
 from drivers.wire_json import encode_command, encode_pose
 from drivers.zenoh_link import Command, ZenohLink
 from mamba_hil.config.lab import ZenohSpec
@@ -116,7 +117,7 @@ def test_dispatch_runs_callbacks_in_the_daemons_event_loop(daemon_side):
                 await asyncio.sleep(0.01)
             return got.result(), threading.current_thread()
 
-    callback_thread, loop_thread = asyncio.run(asyncio.wait_for(main(), 10))
+    callback_thread, loop_thread = run(main(), timeout_s=10)
     assert callback_thread is loop_thread
 
 
