@@ -27,7 +27,7 @@ import math
 import socket
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -37,7 +37,7 @@ from drivers import qtm_wire as wire
 from mamba_hil.config.lab import QtmSpec, QtmTransform
 from mamba_hil.config.scenario import MocapSim
 from sim_plant import qtm_codec as codec
-from sim_plant.mocap_noise import MocapNoise
+from sim_plant.mocap_noise import MocapNoise, WorldPose
 from sim_plant.qtm_codec import BodyPose, Component, Event, FrameContent, PacketType, StreamRequest
 from sim_plant.qtm_measurement import CommandRefused, Measurement
 
@@ -113,15 +113,22 @@ def _parameters_packet(version: tuple[int, int], sections: frozenset[str], rate_
 
 @dataclass
 class _Frame:
+    """One capture frame: the measured pose, turned into QTM's components only when a packet of it is
+    built (most frames of a 100 Hz capture streamed at 10 Hz are never sent)."""
+
     number: int
     timestamp_us: int
-    content: FrameContent
+    seen: WorldPose | None  # the head body's measured world pose (None: not tracked)
     due_t: float
+    to_content: Callable[[WorldPose | None], FrameContent]
     encoded: dict[tuple[Component, ...], bytes] = field(default_factory=dict)
+    _content: FrameContent | None = None
 
     def packet(self, components: tuple[Component, ...]) -> bytes:
         if components not in self.encoded:
-            parts = [codec.frame_component(kind, self.content) for kind in components]
+            if self._content is None:
+                self._content = self.to_content(self.seen)
+            parts = [codec.frame_component(kind, self._content) for kind in components]
             self.encoded[components] = codec.data(self.timestamp_us, self.number, parts)
         return self.encoded[components]
 
@@ -240,6 +247,7 @@ class QtmServer:
             for k in range(self._limits.cameras))
         self._port = qtm_spec.port
         self._frame_number = 0
+        self.packets_streamed = 0  # data packets handed to a TCP connection or the UDP socket
         self._pending: deque[_Frame] = deque()
         self._latest: _Frame | None = None
         self._clients: set[_Client] = set()
@@ -346,11 +354,12 @@ class QtmServer:
             LOG.warning("QTM emulator: ignoring a capture frame at non-finite time %r", t)
             return
         self._frame_number += 1
-        content = self._observe(pose)
+        seen = self._noise.observe(_checked_pose(pose))
+        self._measurement.record(self._frame_number, seen)
         due = t + self._sim.latency_s + max(0.0, extra_latency_s)
         if self._pending:
             due = max(due, self._pending[-1].due_t)
-        self._pending.append(_Frame(self._frame_number, round(t * 1e6), content, due))
+        self._pending.append(_Frame(self._frame_number, round(t * 1e6), seen, due, self._content))
         while self._pending and self._pending[0].due_t <= t + 1e-9:
             self._release(self._pending.popleft())
 
@@ -373,11 +382,9 @@ class QtmServer:
 
     # --- capture model ---------------------------------------------------------------------
 
-    def _observe(self, pose: tuple[float, float, float, float] | None) -> FrameContent:
-        """What the cameras report: QTM frame and units, noise and dropouts of the 6D body and its markers."""
+    def _content(self, seen: WorldPose | None) -> FrameContent:
+        """What the cameras report of a measured pose: QTM's frame and units, the 6D body and its markers."""
         others: list[BodyPose | None] = [None] * (len(self._body_names) - 1)
-        seen = self._noise.observe(_checked_pose(pose))
-        self._measurement.record(self._frame_number, seen)
         if seen is None:
             return FrameContent([*others, None], [None] * len(self._markers_mm))
         position_mm, heading = qtm_from_world(seen, self._spec.world_from_qtm)
@@ -396,6 +403,7 @@ class QtmServer:
                 self._send_stream(client, stream, frame.packet(stream.components))
 
     def _send_stream(self, client: _Client, stream: _Stream, data: bytes) -> None:
+        self.packets_streamed += 1
         if stream.udp_target is None:
             client.send(data)
         elif self._udp is not None:

@@ -74,6 +74,7 @@ class LockstepClock:
         self._substeps = max(1, int(round(self.period / plant.params.step_s)))
         self._capture_period = 1.0 / s.sim.mocap.capture_rate_hz
         self._next_capture = 0.0
+        self._streamed = 0  # the server's packets_streamed at the last delivery
         self._realtime = realtime
         self._wall0: float | None = None
         self._pose_fault, self._mocap_delay = pose_fault, mocap_delay
@@ -99,8 +100,12 @@ class LockstepClock:
                                      0.0 if self._mocap_delay is None else self._mocap_delay(plant.t))
                 self._next_capture += self._capture_period
         self.t = self.ticks * self.period + self.period
-        await self._server.drain()
-        await _deliver(self._poses_received)
+        if self._server.packets_streamed != self._streamed:  # poses on their way: let them arrive
+            self._streamed = self._server.packets_streamed
+            await self._server.drain()
+            await _deliver(self._poses_received)
+        else:  # nothing sent since the last delivery: one turn for whatever else the event loop has
+            await asyncio.sleep(0)
         if self.before_tick is not None:
             self.before_tick(self.t)
         return Tick(self.t, self.period)
