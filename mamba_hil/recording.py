@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from mamba_hil import foxglove_view, log_channels
@@ -30,18 +31,30 @@ FLUSH_INTERVAL_S = 0.5
 
 
 def _to_json(value: Any) -> Any:
-    """json.dumps fallback for numpy values."""
+    """JSON fallback for numpy values."""
     if isinstance(value, (np.ndarray, np.generic)):
         return value.tolist()
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
 _encode = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_to_json).encode
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME
 
 
 def encode_json(message: dict[str, Any]) -> bytes:
-    """A message as the log stores it: compact JSON, numpy values as plain numbers and lists."""
-    return _encode(message).encode()
+    """A message as the log stores it: compact JSON, numpy values as plain numbers and lists.
+
+    ValueError for NaN or an infinity, TypeError for a value JSON cannot hold. orjson encodes (the
+    standard library's encoder costs ten times as much); it writes NaN as null, so output with a null
+    in it is checked by the standard encoder, which also takes what orjson refuses (e.g. huge integers).
+    """
+    try:
+        data = orjson.dumps(message, default=_to_json, option=_ORJSON_OPTIONS)
+    except TypeError:
+        return _encode(message).encode()
+    if b"null" in data:
+        _encode(message)  # ValueError for a non-finite number; a plain None passes
+    return data
 
 
 class RunRecorder:
@@ -111,7 +124,7 @@ class RunRecorder:
         problem = log_channels.check_message(checks, message)
         if problem is None:
             try:
-                data = _encode(message).encode()
+                data = encode_json(message)
             except (TypeError, ValueError) as exc:  # NaN/inf, or a value JSON cannot hold
                 problem = str(exc)
         if problem is not None:
@@ -168,5 +181,5 @@ class RunRecorder:
             "node_id": None,
             "message": f"{channel}: {problem}"[:500],
         }
-        self._add(FAULTS, _encode(fault).encode(), when)
+        self._add(FAULTS, encode_json(fault), when)
         return False

@@ -156,10 +156,12 @@ async def field_run(
     received = {"n": 0}
     clock = LockstepClock(mission, plant, server, modules, lambda: received["n"], realtime=realtime,
                           pose_fault=pose_fault, mocap_delay=mocap_delay)
-    sim_bus.clock = daemon_bus.clock = clock.now  # frames stamped on the simulated time
     daemon_end = daemon_bus if frame_loss is None else LossyBus(daemon_bus, lambda way: frame_loss(clock.t, way))
     joint_bus = JointBus(joint_bus_spec(mission.robot), bus=daemon_end, clock=clock)
     base = TimeBase(time.time_ns() if realtime else LOCKSTEP_START_EPOCH_NS, clock)
+    start_s = base.start_epoch_ns * 1e-9
+    # Frames stamped with the log's Unix time of the simulated moment: the capture writes them unchanged.
+    sim_bus.clock = daemon_bus.clock = lambda: start_s + clock.t
     if live_view is not None:
         live_view.start_run(base.start_epoch_ns)
     core = DaemonCore.in_new_run_folder(mission, runs_dir, joint_bus, base,
