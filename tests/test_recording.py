@@ -10,6 +10,8 @@ import threading
 import jsonschema
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
@@ -17,7 +19,7 @@ from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.config import DEFAULT_SCENARIO, load_mission
 from mamba_hil import foxglove_view
-from mamba_hil.recording import RunRecorder
+from mamba_hil.recording import RunRecorder, encode_json
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 
 N_JOINTS = 9
@@ -245,3 +247,23 @@ def test_writers_on_several_threads_produce_a_consistent_log(tmp_path):
     for node in (1, 3, 5, 7):
         counters = [int(m["message"]) for m in log.channel(ch.FAULTS) if m["node_id"] == node]
         assert counters == list(range(300))
+
+
+_json_leaves = st.none() | st.booleans() | st.integers(min_value=-(2**80), max_value=2**80) | st.floats() | st.text(max_size=8)
+_json_values = st.recursive(_json_leaves, lambda inner: st.lists(inner, max_size=4)
+                            | st.dictionaries(st.text(max_size=4), inner, max_size=4), max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=6), _json_values, max_size=6))
+def test_the_log_encoder_agrees_with_the_standard_one(message):
+    """The fast encoder stores what the standard library's strict one would (same values once decoded)
+    and refuses what it refuses: NaN and infinities (which orjson alone would write as null)."""
+    strict = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+    try:
+        expected = strict.encode(message)
+    except ValueError:
+        with pytest.raises(ValueError):
+            encode_json(message)
+        return
+    assert json.loads(encode_json(message)) == json.loads(expected)
