@@ -22,7 +22,7 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 from cantools.database.can import Message, Signal
-from cantools.database.conversion import IdentityConversion
+from cantools.database.conversion import IdentityConversion, LinearConversion
 
 RANGE_SLACK = 1e-9  # float slack when a decoded value is compared with the DBC's limits
 
@@ -42,6 +42,7 @@ class _Field(NamedTuple):
     sign_bit: int  # 0 for an unsigned signal
     to_scaled: Callable[[int, bool], float] | None  # None: identity (the raw integer is the value)
     to_raw: Callable[[float], int]
+    linear: tuple[float, float] | None  # (scale, offset) of an integer LinearConversion: inlined
     minimum: float
     maximum: float
 
@@ -62,9 +63,11 @@ def _compile_field(message: Message, signal: Signal) -> _Field:
     to_scaled = None if isinstance(conversion, IdentityConversion) else conversion.raw_to_scaled
     minimum = -math.inf if signal.minimum is None else float(signal.minimum)
     maximum = math.inf if signal.maximum is None else float(signal.maximum)
+    linear = ((conversion.scale, conversion.offset)
+              if isinstance(conversion, LinearConversion) and not conversion.is_float else None)
     field = _Field(signal.name, signal.start, (1 << signal.length) - 1,
                    1 << (signal.length - 1) if signal.is_signed else 0,
-                   to_scaled, conversion.numeric_scaled_to_raw, minimum, maximum)
+                   to_scaled, conversion.numeric_scaled_to_raw, linear, minimum, maximum)
     # Every value in the DBC range must fit the bit field, or encoding would wrap silently.
     low, high = (-field.sign_bit, field.sign_bit - 1) if field.sign_bit else (0, field.mask)
     for limit in (minimum, maximum):
@@ -117,11 +120,20 @@ def _encode_source(name: str, length: int, fields: tuple[_Field, ...]) -> str:
     n = len(fields)
     lines = ["def encode(values):", f"    {', '.join(f'v{i}' for i in range(n))}, = values"]
     lines += [f"    if not lo{i} <= v{i} <= hi{i}: _refuse({i}, v{i})" for i in range(n)]
-    # IdentityConversion.numeric_scaled_to_raw is round() for an integer signal: inline it
-    raws = [f"round(v{i})" if f.to_scaled is None else f"raw{i}(v{i})" for i, f in enumerate(fields)]
+    raws = [_raw_expression(i, f) for i, f in enumerate(fields)]
     terms = [f"(({raw} & {f.mask}) << {f.start})" for raw, f in zip(raws, fields)]
     lines.append(f"    return ({' | '.join(terms) or '0'}).to_bytes({length}, 'little')")
     return "\n".join(lines) + "\n"
+
+
+def _raw_expression(i: int, f: _Field) -> str:
+    """The raw integer of value ``v{i}``: cantools' ``numeric_scaled_to_raw``, inlined where it is an
+    expression (identity: round; integer linear: round((v - offset) / scale), the same operations)."""
+    if f.to_scaled is None:
+        return f"round(v{i})"
+    if f.linear is not None:
+        return f"round((v{i} - {f.linear[1]!r}) / {f.linear[0]!r})"
+    return f"raw{i}(v{i})"
 
 
 def _decode_source(name: str, length: int, fields: tuple[_Field, ...]) -> str:
@@ -136,7 +148,9 @@ def _decode_source(name: str, length: int, fields: tuple[_Field, ...]) -> str:
         lines.append(f"    r{i} = (w >> {f.start}) & {f.mask}")
         if f.sign_bit:
             lines.append(f"    if r{i} & {f.sign_bit}: r{i} -= {f.sign_bit << 1}")
-        if f.to_scaled is not None:
+        if f.linear is not None:  # LinearConversion.raw_to_scaled, the same operations
+            lines.append(f"    r{i} = r{i} * {f.linear[0]!r} + {f.linear[1]!r}")
+        elif f.to_scaled is not None:
             lines.append(f"    r{i} = scale{i}(r{i}, False)")
         if not _field_always_in_range(f):
             lines.append(f"    if not lo{i} - {RANGE_SLACK!r} <= r{i} <= hi{i} + {RANGE_SLACK!r}:")
