@@ -44,6 +44,8 @@ OVER_TEMPERATURE_C = 70.0  # the module's own limit
 HOT_C = 80.0  # what an over-temperature injection makes the sensor read
 MAX_LATE_S = 0.5  # how far the status schedule may lag (a stalled process) before it skips frames
 TIME_TOLERANCE_S = 1e-6  # float slack when comparing the clock with the status schedule
+_FAULT_MODES = frozenset({"hold", "limp", "zero"})  # the watchdog's modes: ReferenceTimeout is set
+_NO_FAULTS: frozenset[FaultKind] = frozenset()
 
 
 class JointPlant(Protocol):
@@ -124,8 +126,10 @@ class EmulatedModules(CanEndpoint):
         self._now = 0.0  # the tick being run: when a reference arrived
         super().__init__(ModuleStats(), bus=bus, channel=None if can_spec is None else can_channel(can_spec),
                          protocol=protocol)
+        # sensor readings are limited to what the status frame can carry (the DBC's ranges)
         status = self.protocol.status_message(robot.modules[0].node_id)
-        self._status_ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in status.signals}
+        ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in status.signals}
+        self._angle_range, self._temperature_range = ranges["Angle"], ranges["Temperature"]
 
     def inject(self, node_id: int, fault: FaultKind | str) -> None:
         """Fault injection: one of :data:`INJECTABLE` (a :class:`FaultKind` or its value) on one module."""
@@ -149,7 +153,7 @@ class EmulatedModules(CanEndpoint):
             self._t0 = now
         self._now = now
         self.poll()
-        angles = self.plant.joint_angles()
+        angles = list(self.plant.joint_angles())  # plain floats: indexed once per module
         for node in self._nodes.values():
             mode = self._mode(node, now)
             self._command_plant(node, mode)
@@ -207,34 +211,38 @@ class EmulatedModules(CanEndpoint):
             return
         angle = float(angles[node.module.joint - 1]) if node.module.axis == "horizontal" else 0.0
         temperature = HOT_C if node.hot else self.temperature_c
-        faults = set()
-        if node.leak:
-            faults.add(FaultKind.LEAK)
-        if temperature > OVER_TEMPERATURE_C:
-            faults.add(FaultKind.OVER_TEMPERATURE)
-        if mode in ("hold", "limp", "zero"):
-            faults.add(FaultKind.REFERENCE_TIMEOUT)
-        if mode in ("limp", "zero"):
-            faults.add(FaultKind.WATCHDOG_FALLBACK)
-        if node.rejected:
-            faults.add(FaultKind.REFERENCE_REJECTED)
+        faults = (self._faults(node, mode, temperature)
+                  if node.leak or node.rejected or mode in _FAULT_MODES or temperature > OVER_TEMPERATURE_C
+                  else _NO_FAULTS)
+        low, high = self._angle_range
         status = Status(
             node_id=node.module.node_id,
-            angle=self._saturate("Angle", angle if math.isfinite(angle) else 0.0),
-            temperature_c=self._saturate("Temperature", temperature),
+            angle=min(max(angle, low), high) if math.isfinite(angle) else 0.0,
+            temperature_c=min(max(temperature, self._temperature_range[0]), self._temperature_range[1]),
             applied_counter=node.last_counter or 0,
             enabled=node.reference_enabled,
             mode=mode,
-            faults=frozenset(faults),
+            faults=faults,
             sequence=node.sequence,
         )
         node.sequence = (node.sequence + 1) % 256
         self.send(self.protocol.encode_status(status))
 
-    def _saturate(self, signal: str, value: float) -> float:
-        """A sensor reading limited to what the status frame can carry (the DBC's range)."""
-        low, high = self._status_ranges[signal]
-        return min(max(value, low), high)
+    @staticmethod
+    def _faults(node: _Node, mode: str, temperature: float) -> frozenset[FaultKind]:
+        """The fault bits a module in ``mode`` reports."""
+        faults = set()
+        if node.leak:
+            faults.add(FaultKind.LEAK)
+        if temperature > OVER_TEMPERATURE_C:
+            faults.add(FaultKind.OVER_TEMPERATURE)
+        if mode in _FAULT_MODES:
+            faults.add(FaultKind.REFERENCE_TIMEOUT)
+        if mode in ("limp", "zero"):
+            faults.add(FaultKind.WATCHDOG_FALLBACK)
+        if node.rejected:
+            faults.add(FaultKind.REFERENCE_REJECTED)
+        return frozenset(faults)
 
 
 
