@@ -19,6 +19,7 @@ from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from mamba_hil.recording import RunRecorder
 from mamba_hil.run_outputs import Observer, RunOutputs
+from mamba_vocabulary import FaultKind
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil.summary import judge
 from mamba_hil.timebase import TimeBase
@@ -122,18 +123,19 @@ class DaemonCore:
         received = self.bus.take_received()
         if received:
             bus_to_run = self.clock() - self.bus.clock()  # the bus stamps on its own (process) clock
+            c = dict(zip(received[0]._fields, zip(*received)))  # field -> its column (named tuples)
             self.outputs.write(ch.MODULE_STATUS, {
                 "t": now,
-                "node_id": [st.node_id for st in received],
-                "rx_t": [st.last_seen + bus_to_run for st in received],
-                "sequence": [st.sequence for st in received],
-                "angle": [ch.finite_or_none(st.angle) for st in received],
-                "temperature_c": [ch.finite_or_none(st.temperature_c) for st in received],
-                "enabled": [st.enabled for st in received],
-                "mode": [st.mode for st in received],
-                "leak": [st.leak for st in received],
-                "faults": [sorted(st.faults) for st in received],
-                "applied_counter": [st.applied_counter for st in received],
+                "node_id": list(c["node_id"]),
+                "rx_t": [seen + bus_to_run for seen in c["last_seen"]],
+                "sequence": list(c["sequence"]),
+                "angle": [ch.finite_or_none(angle) for angle in c["angle"]],
+                "temperature_c": [ch.finite_or_none(temperature) for temperature in c["temperature_c"]],
+                "enabled": list(c["enabled"]),
+                "mode": list(c["mode"]),
+                "leak": [FaultKind.LEAK in faults for faults in c["faults"]],
+                "faults": [sorted(faults) for faults in c["faults"]],
+                "applied_counter": list(c["applied_counter"]),
             }, now)
 
     def health(self) -> ModuleHealth:
