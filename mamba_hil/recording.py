@@ -57,50 +57,19 @@ def encode_json(message: dict[str, Any]) -> bytes:
     return data
 
 
-class RunRecorder:
-    """Writes the channels of :mod:`mamba_hil.log_channels` into ``path``.
+class CheckedChannels:
+    """The checking half of a recorder: each message against its channel's schema, then encoded; a
+    refused one becomes a ``/faults`` entry saying why. Subclasses store the records (:meth:`_add`).
 
-    Messages carry the run's control time ``t`` (s); each record's ``log_time`` is the Unix time
-    ``start_epoch_ns + t`` (:class:`mamba_hil.timebase.TimeBase`), so Foxglove shows the run's date.
-
-    ``counts`` holds the number of messages written per channel, ``rejected`` the number refused.
-    Safe to call from several threads; never call it from a signal handler (set a flag there instead:
-    a handler that interrupts a write and waits for the recorder would deadlock).
+    ``rejected`` counts the refused messages. Safe to call from several threads; never call it from a
+    signal handler (set a flag there instead: a handler that interrupts a write and waits for the
+    recorder would deadlock).
     """
 
-    def __init__(
-        self,
-        path: Path | str,
-        flush_interval_s: float = FLUSH_INTERVAL_S,
-        chunk_size: int = CHUNK_SIZE_BYTES,
-        start_epoch_ns: int = LOCKSTEP_START_EPOCH_NS,
-    ) -> None:
-        self.path = Path(path)
-        self.start_epoch_ns = start_epoch_ns
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.LZ4)
-        self._writer.start(profile="", library="mamba-hil")
-        self._channel_ids: dict[str, int] = {}
-        self._checks: dict[str, tuple[log_channels.FieldCheck, ...]] = {}
-        for name, schema in log_channels.SCHEMAS.items():
-            schema_id = self._writer.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            self._channel_ids[name] = self._writer.register_channel(
-                topic=name, message_encoding="json", schema_id=schema_id
-            )
-            self._checks[name] = log_channels.compile_checks(schema)
-        for topic, message_type in foxglove_view.SCHEMAS.items():
-            fox = message_type.get_schema()
-            schema_id = self._writer.register_schema(name=fox.name, encoding=fox.encoding, data=fox.data)
-            self._channel_ids[topic] = self._writer.register_channel(
-                topic=topic, message_encoding=fox.encoding, schema_id=schema_id
-            )
-        self.counts: dict[str, int] = dict.fromkeys(self._channel_ids, 0)
+    def __init__(self) -> None:
+        self._checks = {name: log_channels.compile_checks(schema) for name, schema in log_channels.SCHEMAS.items()}
         self.rejected = 0
         self._last_t = 0.0
-        self._flush_interval_s = flush_interval_s
-        self._last_flush = -math.inf  # the first flush_if_due flushes and starts the timer
         self._closed = False
         self._lock = threading.Lock()
 
@@ -130,7 +99,74 @@ class RunRecorder:
         if problem is not None:
             return self._reject(channel, problem, t)
         self._add(channel, data, t)
+        self._last_t = max(self._last_t, t)
         return True
+
+    def _reject(self, channel: str, problem: str, t: float | None = None) -> bool:
+        self.rejected += 1
+        when = self._last_t if t is None else t
+        fault = {
+            "t": when,
+            "kind": FaultKind.LOG_REJECTED,
+            "severity": "warning",
+            "node_id": None,
+            "message": f"{channel}: {problem}"[:500],
+        }
+        self._add(FAULTS, encode_json(fault), when, derive=False)
+        self._last_t = max(self._last_t, when)
+        return False
+
+    def _add(self, channel: str, data: bytes, t: float, derive: bool = True) -> None:
+        """Store one checked record; ``derive``: whether its Foxglove view is derived (not for the
+        ``/faults`` entry of a refused message)."""
+        raise NotImplementedError
+
+
+class RunRecorder(CheckedChannels):
+    """Writes the channels of :mod:`mamba_hil.log_channels` into ``path``, in this process.
+
+    Messages carry the run's control time ``t`` (s); each record's ``log_time`` is the Unix time
+    ``start_epoch_ns + t`` (:class:`mamba_hil.timebase.TimeBase`), so Foxglove shows the run's date.
+    ``counts`` holds the number of messages written per channel.
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        chunk_size: int = CHUNK_SIZE_BYTES,
+        start_epoch_ns: int = LOCKSTEP_START_EPOCH_NS,
+    ) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self.start_epoch_ns = start_epoch_ns
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.LZ4)
+        self._writer.start(profile="", library="mamba-hil")
+        self._channel_ids: dict[str, int] = {}
+        for name, schema in log_channels.SCHEMAS.items():
+            schema_id = self._writer.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            self._channel_ids[name] = self._writer.register_channel(
+                topic=name, message_encoding="json", schema_id=schema_id
+            )
+        for topic, message_type in foxglove_view.SCHEMAS.items():
+            fox = message_type.get_schema()
+            schema_id = self._writer.register_schema(name=fox.name, encoding=fox.encoding, data=fox.data)
+            self._channel_ids[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=fox.encoding, schema_id=schema_id
+            )
+        self.counts: dict[str, int] = dict.fromkeys(self._channel_ids, 0)
+        self._flush_interval_s = flush_interval_s
+        self._last_flush = -math.inf  # the first flush_if_due flushes and starts the timer
+
+    def write_checked(self, channel: str, data: bytes, t: float) -> None:
+        """Record a message that a :class:`CheckedChannels` has already checked and encoded."""
+        with self._lock:
+            if not self._closed:
+                self._add(channel, data, t)
+                self._last_t = max(self._last_t, t)
 
     def write_foxglove(self, topic: str, message: Any, t: float) -> None:
         """Record a message of :data:`mamba_hil.foxglove_view.SCHEMAS` (derived by the view from
@@ -146,6 +182,12 @@ class RunRecorder:
             if not self._closed and wall_now - self._last_flush >= self._flush_interval_s:
                 self._writer.flush()
                 self._last_flush = wall_now
+
+    def flush(self) -> None:
+        """Put everything recorded so far on disk as complete chunks, now."""
+        with self._lock:
+            if not self._closed:
+                self._writer.flush()
 
     def close(self) -> None:
         """Write the last chunk, the index and the summary; the file is then complete."""
@@ -164,22 +206,8 @@ class RunRecorder:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    def _add(self, channel: str, data: bytes, t: float) -> None:
+    def _add(self, channel: str, data: bytes, t: float, derive: bool = True) -> None:
         stamp = epoch_ns(self.start_epoch_ns, t)
         sequence = self.counts[channel]
         self._writer.add_message(self._channel_ids[channel], stamp, data, stamp, sequence)
         self.counts[channel] = sequence + 1
-        self._last_t = max(self._last_t, t)
-
-    def _reject(self, channel: str, problem: str, t: float | None = None) -> bool:
-        self.rejected += 1
-        when = self._last_t if t is None else t
-        fault = {
-            "t": when,
-            "kind": FaultKind.LOG_REJECTED,
-            "severity": "warning",
-            "node_id": None,
-            "message": f"{channel}: {problem}"[:500],
-        }
-        self._add(FAULTS, encode_json(fault), when)
-        return False

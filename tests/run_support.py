@@ -112,3 +112,12 @@ def run_start_unix_s(run_dir: Path) -> float:
                 if isinstance(message, dict) and "t" in message:
                     return record.log_time * 1e-9 - message["t"]
     raise ValueError(f"{run_dir}: no message yet")
+
+
+def wait_until_complete(run_dir: Path, timeout_s: float = 30.0) -> runlog.RunLog:
+    """The run's log once its writer (mamba_hil.log_writer, a process of its own, which outlives a killed
+    daemon) has completed it, or as it is at the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while not (log := runlog.load(run_dir)).complete and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return log

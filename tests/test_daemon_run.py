@@ -20,7 +20,7 @@ import yaml
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_vocabulary import ExitCode
-from run_support import ctl, free_port, rearm_then_exit, wait_for_state
+from run_support import ctl, free_port, rearm_then_exit, wait_for_state, wait_until_complete
 
 @pytest.fixture
 def short_scenario(tmp_path):
@@ -109,8 +109,8 @@ def test_sigkill_leaves_a_readable_log(short_scenario, tmp_path):
     killed_at = time.monotonic()
     proc.kill()
     proc.communicate(timeout=30)
-    log = runlog.load(run_dir)
-    assert not log.complete
+    log = wait_until_complete(run_dir)
+    assert log.complete  # the daemon's log writer outlives it and completes the file
     poses = log.column("/pose", "t")
     refs_t = log.column("/joint_refs", "t")
     # at most the last second is lost: the log runs to within ~1 s of the kill (the daemon's clock)

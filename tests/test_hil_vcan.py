@@ -25,7 +25,7 @@ from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission, load_robot
 
 import hil_support
-from run_support import cli, free_port, rearm_then_exit, run_start_unix_s, start_sim, stop, wait_for_state
+from run_support import cli, free_port, rearm_then_exit, run_start_unix_s, start_sim, stop, wait_for_state, wait_until_complete
 
 pytestmark = pytest.mark.vcan
 
@@ -190,8 +190,8 @@ def test_killing_the_daemon_leaves_the_robot_straight_and_a_new_daemon_takes_ove
     assert all(f["WatchdogFallback"] and f["ReferenceTimeout"] for f in last.values())
     straight = [abs(f["Angle"]) for f in last.values()]
     assert max(straight) < math.radians(3.0), np.degrees(straight)  # then: zero (the robot file)
-    killed_log = runlog.load(first)  # readable up to its last flush
-    assert "running" in [m["state"] for m in killed_log.channel("/state")] and not killed_log.complete
+    killed_log = wait_until_complete(first)  # the killed daemon's log writer completes its file
+    assert "running" in [m["state"] for m in killed_log.channel("/state")] and killed_log.complete
     assert restarted.returncode == 0
     summary = json.loads((second / "summary.json").read_text())
     assert summary["final_state"] == "stopped" and summary["stop_reason"] == "stop by SIGTERM"

@@ -1,5 +1,6 @@
-"""A run killed with SIGKILL leaves a log that is readable up to its last flush, which is at most
-the flush interval and two ticks before the kill."""
+"""A run killed with SIGKILL leaves a readable log: complete up to the tick in progress when the daemon
+alone is killed (its log writer completes the file), up to its last flush (at most the flush interval
+and two ticks before the kill) when the log writer dies with it."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
-from run_support import cli, free_port, wait_for_state
+from run_support import cli, free_port, wait_for_state, wait_until_complete
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -79,6 +80,14 @@ def run_queue_wait_s(pid: int) -> float:
     return int(Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()[1]) * 1e-9
 
 
+def log_writer_pid(daemon_pid: int) -> int:
+    """The daemon's log writer process (python -m mamba_hil.log_writer)."""
+    for child in Path(f"/proc/{daemon_pid}/task/{daemon_pid}/children").read_text().split():
+        if b"mamba_hil.log_writer" in Path(f"/proc/{child}/cmdline").read_bytes():
+            return int(child)
+    raise AssertionError(f"no log writer among the children of {daemon_pid}")
+
+
 @pytest.fixture
 def short_scenario(tmp_path):
     data = yaml.safe_load((CONFIG_DIR / "scenarios" / "fig7.yaml").read_text())
@@ -106,45 +115,62 @@ def last_log_time_s(mcap: Path, topic: str) -> float:
     return last * 1e-9
 
 
-def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(short_scenario, tmp_path):
+@pytest.mark.parametrize("killed", ["daemon", "process group"])
+def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(short_scenario, tmp_path, killed):
     """``mamba-hil run --with-sim`` killed when its log on disk is oldest: as soon as the file has not
     grown for CLAIMED_LOSS_S + 0.1 s (a recorder that keeps its promise has flushed again by then), or after WATCH_S.
-    The kill time is taken just before the signal, on the log's clock (Unix time: the MCAP's log_time); the time the
-    scheduler kept the control loop off the CPU after the next flush was due is allowed on top."""
+
+    The daemon alone killed: its log writer (mamba_hil.log_writer, a process of its own) writes what it was
+    handed, a tick's records at the end of each tick, and completes the file. The whole process group
+    killed (the writer too): the file holds what was last flushed. The kill time is taken just before the
+    signal, on the log's clock (Unix time: the MCAP's log_time); the time the scheduler kept the control
+    loop (and the writer, whose flush it is in the second case) off the CPU after the next hand-over was due is
+    allowed on top."""
     mission = load_mission(short_scenario)
     tick_s = 1.0 / mission.scenario.control.rate_hz
-    bound_s = CLAIMED_LOSS_S + 2 * tick_s
+    claimed_s = tick_s if killed == "daemon" else CLAIMED_LOSS_S
+    bound_s = claimed_s + 2 * tick_s
     proc = cli("run", "--config", str(short_scenario), "--with-sim", "--runs-dir", str(tmp_path),
-               "--qtm-port", str(free_port()))
+               "--qtm-port", str(free_port()), start_new_session=True)
     try:
         run_dir = wait_for_state(tmp_path, "running", proc)
+        writer = log_writer_pid(proc.pid)
         mcap = run_dir / runlog.LOG_NAME
         size, grew = mcap.stat().st_size, time.time()
-        waits: list[tuple[float, float]] = []  # (time, run-queue wait so far) while watching
+        waits: list[tuple[float, float]] = []  # (time, run-queue wait so far of the loop and the writer)
+
+        def waited() -> float:
+            return run_queue_wait_s(proc.pid) + (run_queue_wait_s(writer) if killed != "daemon" else 0.0)
+
         end = time.time() + WATCH_S
         while (now := time.time()) < end and now - grew < CLAIMED_LOSS_S + 0.1:
-            waits.append((now, run_queue_wait_s(proc.pid)))
+            waits.append((now, waited()))
             if (new_size := mcap.stat().st_size) != size:
                 size, grew = new_size, now
             time.sleep(POLL_S)
-        waits.append((time.time(), run_queue_wait_s(proc.pid)))
+        waits.append((time.time(), waited()))
         killed_at = time.time()
-        os.kill(proc.pid, signal.SIGKILL)
+        if killed == "daemon":
+            os.kill(proc.pid, signal.SIGKILL)
+        else:
+            os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
     assert proc.returncode == -signal.SIGKILL
-    log = runlog.load(run_dir)
-    assert not log.complete
+    if killed == "daemon":
+        assert wait_until_complete(run_dir).complete, "the log writer did not complete the file"
+    else:
+        assert not runlog.load(run_dir).complete
     last_ref = last_log_time_s(mcap, ch.JOINT_REFS)
     lost_s = killed_at - last_ref
-    # The scheduler's share: the control loop's run-queue wait from when the next flush was due (the
-    # last sample before) to the kill.
-    due = last_ref + CLAIMED_LOSS_S
+    # The scheduler's share: the control loop's run-queue wait (and the writer's, when the file is the flushed
+    # one) from when the next hand-over was due (the last sample before) to the kill.
+    due = last_ref + claimed_s
     waited_s = waits[-1][1] - max((w for t, w in waits if t <= due), default=waits[0][1])
     assert lost_s <= bound_s + waited_s, (
         f"{lost_s:.3f} s of references lost, bound {bound_s:.3f} s + {waited_s:.3f} s the control loop "
-        f"waited for a CPU after the next flush was due"
+        f"waited for a CPU after the next hand-over was due"
     )

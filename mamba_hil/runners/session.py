@@ -17,7 +17,7 @@ from mamba_hil import log_channels as ch
 from mamba_hil import plots, run_folder, runlog
 from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
-from mamba_hil.recording import RunRecorder
+from mamba_hil.log_writer import LogWriter
 from mamba_hil.run_outputs import Observer, RunOutputs
 from mamba_vocabulary import FaultKind
 from mamba_vocabulary.samples import PoseSample
@@ -84,7 +84,7 @@ class DaemonCore:
         self.time_base = time_base
         self.clock = time_base.clock  # the run's control time, s from its start
         self.telemetry = telemetry
-        self.recorder = RunRecorder(self.run_dir / "run.mcap", start_epoch_ns=time_base.start_epoch_ns)
+        self.recorder = LogWriter(self.run_dir / "run.mcap", start_epoch_ns=time_base.start_epoch_ns)
         self.outputs = RunOutputs(self.recorder, observers)  # the recorder, the service log, the live view
         self.outputs.write(ch.MISSION, ch.mission_message(mission), self.clock())
         # on the MCAP's clock: Unix time, the run's start + t
@@ -199,7 +199,7 @@ class DaemonCore:
             "bus": dict(vars(self.bus.stats)),
             "can_log_frames": self.bus.stop_capture(),
             "log_counts": dict(self.recorder.counts),
-            "log_view_errors": self.outputs.errors,
+            "log_view_errors": self.outputs.errors + self.recorder.view_errors,
             **(extra or {}),
         }
         summary["outcome"] = judge(summary, self.loop.stop, self.loop.started).as_dict()

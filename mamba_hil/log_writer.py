@@ -1,0 +1,226 @@
+"""The run log, written by a process of its own: the run's process only checks and encodes.
+
+:class:`LogWriter` has the recorder's surface (``write``, ``flush_if_due``, ``close``, ``counts``,
+``rejected``). It checks every message against its channel's schema and encodes it at once, so the
+caller learns at once whether a message was refused, as with :class:`mamba_hil.recording.RunRecorder`.
+The encoded records go, a tick's worth at a time, through a pipe to ``python -m mamba_hil.log_writer``
+on the machine's other core. That process owns the MCAP file: it writes the records, derives and
+writes their Foxglove view (:class:`mamba_hil.foxglove_view.FoxgloveView`), puts complete chunks on
+disk when told to flush, and completes the file at the end.
+
+What a kill loses: if the run's process dies, even by SIGKILL, the writer reads the end of the pipe,
+writes every record it was sent and completes the file, so the log loses at most the tick in
+progress. If both die at once (SIGKILL to the process group), the file holds what was last flushed, at
+most the flush interval old, and stays readable (the recorder's guarantee). The writer ignores
+SIGINT, SIGTERM and SIGHUP: a Ctrl-C or a service stop reaches the run's process, which stops in
+order and closes the log; the writer ends with it.
+"""
+
+from __future__ import annotations
+
+import enum
+import fcntl
+import logging
+import math
+import pickle
+import signal
+import struct
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import orjson
+
+from mamba_hil import log_channels as ch
+from mamba_hil.foxglove_view import SCHEMAS as FOXGLOVE_SCHEMAS
+from mamba_hil.foxglove_view import FoxgloveView
+from mamba_hil.recording import FLUSH_INTERVAL_S, CheckedChannels, RunRecorder
+
+LOG = logging.getLogger(__name__)
+_LENGTH = struct.Struct("<I")  # each batch on the pipe: its length, then the pickled list of operations
+PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux's default maximum): seconds of records while the writer starts
+CLOSE_TIMEOUT_S = 60.0  # how long close() waits for the writer to complete the file
+
+
+class _Op(enum.IntEnum):
+    RECORD = 0  # (RECORD, channel, data, t, derive): one checked and encoded message
+    FLUSH = 1  # put the records so far on disk as complete chunks
+    CLOSE = 2  # complete the file and report
+
+
+class LogFile:
+    """The writing end: a run's MCAP with its Foxglove view, fed with checked and encoded records.
+
+    The view of a tick's messages is derived at the tick's ``/loop_timing`` record, which the run writes
+    after its references are out. A failure of the view is counted in ``view_errors`` and never stops
+    the log.
+    """
+
+    def __init__(self, path: Path | str, start_epoch_ns: int) -> None:
+        self.recorder = RunRecorder(path, start_epoch_ns=start_epoch_ns)  # flushed when the run's process says
+        self.view = FoxgloveView(start_epoch_ns)
+        self.view_errors = 0
+        self._pending: list[tuple[str, bytes, float]] = []
+
+    def add(self, channel: str, data: bytes, t: float, derive: bool) -> None:
+        self.recorder.write_checked(channel, data, t)
+        if derive:
+            self._pending.append((channel, data, t))
+            if channel == ch.LOOP_TIMING:
+                self.derive_pending()
+
+    def derive_pending(self) -> None:
+        """Record the Foxglove view of the records added since the last call."""
+        pending, self._pending = self._pending, []
+        for channel, data, t in pending:
+            try:
+                for topic, derived in self.view.derive(channel, orjson.loads(data), t):
+                    self.recorder.write_foxglove(topic, derived, t)
+            except Exception:  # noqa: BLE001 - a view's bug must not cost the run its log
+                self.view_errors += 1
+                if self.view_errors == 1:
+                    LOG.exception("log writer: deriving the Foxglove view of %s failed (further failures are counted)",
+                                  channel)
+
+    def flush(self) -> None:
+        self.recorder.flush()
+
+    def close(self) -> dict[str, Any]:
+        """Derive what is pending and complete the file; the counts per channel and the view's errors."""
+        self.derive_pending()
+        self.recorder.close()
+        return {"counts": dict(self.recorder.counts), "view_errors": self.view_errors}
+
+
+def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO) -> None:
+    """Write the records read from ``source`` into ``path`` until CLOSE or the end of the pipe, then
+    complete the file and send the report to ``reply``."""
+    log = LogFile(path, start_epoch_ns)
+    try:
+        while True:
+            header = source.read(_LENGTH.size)
+            if len(header) < _LENGTH.size:
+                break  # the run's process ended without CLOSE (it died): keep what it sent
+            payload = source.read(_LENGTH.unpack(header)[0])
+            if len(payload) < _LENGTH.unpack(header)[0]:
+                break  # cut off mid-batch: the batch is lost, the file is still completed
+            ops = pickle.loads(payload)  # noqa: S301 - our own pipe from the process that started us
+            for op in ops:
+                if op[0] == _Op.RECORD:
+                    log.add(*op[1:])
+                elif op[0] == _Op.FLUSH:
+                    log.flush()
+            if ops and ops[-1][0] == _Op.CLOSE:
+                break
+    finally:
+        report = log.close()
+        try:
+            reply.write(pickle.dumps(report))
+            reply.flush()
+        except OSError:
+            pass  # nobody to tell: the run's process is gone
+
+
+class LogWriter(CheckedChannels):
+    """A run's ``run.mcap`` written by ``python -m mamba_hil.log_writer`` (see the module's docstring).
+
+    ``counts`` holds the messages per channel: the run's own channels as sent, and after :meth:`close`
+    every channel the file holds (the Foxglove view's too). ``view_errors`` counts the view's failures.
+    A writer that died is reported once in the service log; the run goes on without a log rather than
+    stop (``failed``).
+    """
+
+    def __init__(self, path: Path | str, start_epoch_ns: int, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self.start_epoch_ns = start_epoch_ns
+        self.counts: dict[str, int] = dict.fromkeys([*ch.SCHEMAS, *FOXGLOVE_SCHEMAS], 0)
+        self.view_errors = 0
+        self.failed = False
+        self._flush_interval_s = flush_interval_s
+        self._last_flush = -math.inf
+        self._ops: list[tuple] = []
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", "mamba_hil.log_writer", str(self.path), str(start_epoch_ns)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        assert self._process.stdin is not None and self._process.stdout is not None
+        self._pipe, self._reply = self._process.stdin, self._process.stdout
+        try:
+            fcntl.fcntl(self._pipe.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        except OSError:  # above /proc/sys/fs/pipe-max-size: the default capacity will do
+            pass
+
+    def _add(self, channel: str, data: bytes, t: float, derive: bool = True) -> None:
+        self._ops.append((_Op.RECORD, channel, data, t, derive))
+        self.counts[channel] += 1
+
+    def flush_if_due(self, wall_now: float) -> None:
+        """Hand the records so far to the writer (once a tick); ask it to put them on disk as complete
+        chunks if the last flush is older than the flush interval."""
+        with self._lock:
+            if self._closed:
+                return
+            if wall_now - self._last_flush >= self._flush_interval_s:
+                self._ops.append((_Op.FLUSH,))
+                self._last_flush = wall_now
+            self._send()
+
+    def close(self) -> None:
+        """Send what is left, let the writer complete the file and take its counts."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._ops.append((_Op.CLOSE,))
+            self._send()
+            try:
+                self._pipe.close()
+            except OSError:
+                pass
+            try:
+                report = pickle.loads(self._reply.read())  # noqa: S301 - our own child's report
+                self.counts, self.view_errors = report["counts"], report["view_errors"]
+            except (EOFError, OSError, pickle.UnpicklingError, KeyError):
+                self._fail("the log writer ended without its report")
+            finally:
+                self._reply.close()
+            try:
+                self._process.wait(timeout=CLOSE_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._fail(f"the log writer did not finish within {CLOSE_TIMEOUT_S:g} s")
+
+    def __enter__(self) -> "LogWriter":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _send(self) -> None:
+        ops, self._ops = self._ops, []
+        if not ops or self.failed:
+            return
+        payload = pickle.dumps(ops, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            self._pipe.write(_LENGTH.pack(len(payload)) + payload)
+            self._pipe.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            self._fail("the log writer is gone")
+
+    def _fail(self, why: str) -> None:
+        if not self.failed:
+            self.failed = True
+            LOG.error("%s: %s is incomplete (exit status %s)", why, self.path, self._process.poll())
+
+
+def main(argv: list[str]) -> int:
+    path, start_epoch_ns = argv
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)  # the run's process stops in order and closes the pipe
+    serve(path, int(start_epoch_ns), sys.stdin.buffer, sys.stdout.buffer)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,123 @@
+"""The run log written by a process of its own (mamba_hil.log_writer): the same file as in-process
+recording, refusals known at once, the file completed when the run's process dies, and a dead
+writer never stopping the run."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+from mcap.reader import make_reader
+
+from mamba_hil import log_channels as ch
+from mamba_hil import runlog
+from mamba_hil.log_writer import LogFile, LogWriter
+from mamba_hil.recording import CheckedChannels, encode_json
+from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
+from test_recording import MISSION_MESSAGE, sample_messages
+
+TICKS = 60
+
+
+def run_messages() -> list[tuple[str, dict, float]]:
+    """A run's messages in order: the mission, then per tick every channel, /loop_timing last."""
+    out = [(ch.MISSION, MISSION_MESSAGE, 0.0)]
+    for k in range(TICKS):
+        t = 0.02 * k
+        tick = {name: m for name, m in sample_messages(t).items() if name != ch.MISSION}
+        out += [(name, m, t) for name, m in tick.items() if name != ch.LOOP_TIMING]
+        out.append((ch.LOOP_TIMING, tick[ch.LOOP_TIMING], t))
+    out.append((ch.CONTROL, {"t": 2.0, "phi0": math.nan, "heading": 0.0, "heading_rate": 0.0, "heading_error": 0.0}, 2.0))
+    return out
+
+
+def records(path) -> list[tuple[str, int, bytes]]:
+    """(topic, log_time, data) of every message in the file, in file order."""
+    with open(path, "rb") as f:
+        return [(channel.topic, message.log_time, message.data)
+                for _, channel, message in make_reader(f).iter_messages(log_time_order=False)]
+
+
+class _InProcess(CheckedChannels):
+    """The same checks, feeding a LogFile in this process: the reference for the writer process."""
+
+    def __init__(self, path) -> None:
+        super().__init__()
+        self.file = LogFile(path, LOCKSTEP_START_EPOCH_NS)
+
+    def _add(self, channel, data, t, derive=True) -> None:
+        self.file.add(channel, data, t, derive)
+
+
+def test_the_writer_process_writes_the_file_in_process_recording_writes(tmp_path):
+    reference = _InProcess(tmp_path / "reference.mcap")
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+    accepted = []
+    for k, (channel, message, t) in enumerate(run_messages()):
+        accepted.append((reference.write(channel, message, t), writer.write(channel, message, t)))
+        if channel == ch.LOOP_TIMING:
+            writer.flush_if_due(0.1 * k)
+    report = reference.file.close()
+    writer.close()
+    assert accepted[-1] == (False, False) and all(a == b for a, b in accepted)  # the NaN refused at once by both
+    assert writer.rejected == reference.rejected == 1
+    assert records(tmp_path / "run.mcap") == records(tmp_path / "reference.mcap")
+    assert writer.counts == report["counts"] and writer.counts["/tf"] > 0 and writer.counts[ch.FAULTS] == TICKS + 1
+    assert writer.view_errors == 0 and not writer.failed
+    log = runlog.load(tmp_path / "run.mcap")
+    assert log.complete and log.count(ch.LOOP_TIMING) == TICKS
+
+
+CHILD = textwrap.dedent(
+    """
+    import os, signal, sys
+    from mamba_hil.log_writer import LogWriter
+    from test_log_writer import run_messages
+    writer = LogWriter(sys.argv[1], 0, flush_interval_s=3600.0)
+    for channel, message, t in run_messages()[:-1]:
+        writer.write(channel, message, t)
+    writer.flush_if_due(0.0)  # handed over, never flushed to disk by the flush interval
+    print(writer._process.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
+
+
+def test_a_killed_run_process_leaves_a_complete_file(tmp_path):
+    """SIGKILL of the process that writes the log: its writer writes everything it was handed and
+    completes the file (nothing was flushed before)."""
+    path = tmp_path / "run.mcap"
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(path)], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": os.path.dirname(__file__)})
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    writer_pid = int(proc.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and os.path.exists(f"/proc/{writer_pid}"):
+        time.sleep(0.05)
+    log = runlog.load(path)
+    assert log.complete and log.count(ch.LOOP_TIMING) == TICKS and log.count(ch.MISSION) == 1
+
+
+def test_a_dead_writer_is_reported_and_never_stops_the_run(tmp_path, caplog):
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+    writer._process.kill()
+    writer._process.wait()
+    for k, (channel, message, t) in enumerate(run_messages()[:50]):
+        assert writer.write(channel, message, t)
+        writer.flush_if_due(float(k))
+    writer.close()  # no exception: the run goes on without its log
+    assert writer.failed
+    assert sum("log writer" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_records_are_encoded_as_the_recorder_encodes_them(tmp_path):
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+    message = sample_messages(0.5)[ch.CONTROL]
+    writer.write(ch.CONTROL, message, 0.5)
+    writer.close()
+    assert [data for topic, _, data in records(tmp_path / "run.mcap") if topic == ch.CONTROL] == [encode_json(message)]
