@@ -10,6 +10,11 @@ for delivering each frame to one more end.
 
 Frames are stamped by the interface (the kernel's or python-can's ``time.time()``, or the
 ``inprocess`` bus's own clock); ``offset_s`` moves them onto the clock of the run's other logs.
+
+On the ``inprocess`` bus the file may be written by another process (the run's log writer, on the
+machine's other core): :class:`HandedOverCapture` only takes what the tap heard, as plain
+``(timestamp, id, extended, data)`` tuples, and a :class:`FrameLog` in that process writes them with
+python-can's ``Logger``.
 """
 
 from __future__ import annotations
@@ -99,3 +104,58 @@ class CanCapture:
             self._writer.stop()
             self.tap.shutdown()
         return self._listener.frames
+
+
+CapturedFrame = tuple[float, int, bool, bytes]  # (timestamp on the log's clock, arbitration ID, extended ID, data)
+
+
+class HandedOverCapture:
+    """A capture of an ``inprocess`` bus whose file another process writes: :meth:`take` hands over the
+    frames heard since the last call, on the clock of the run's other logs (a :class:`FrameLog` writes them)."""
+
+    def __init__(self, tap: InProcessBus, offset_s: float = 0.0) -> None:
+        self.tap = tap
+        self.offset_s = offset_s
+        self.channel = str(tap.channel_id)
+        self.frames = 0
+
+    @classmethod
+    def start(cls, bus: can.BusABC, log_time_now: float) -> HandedOverCapture:
+        """Tap the channel of ``bus`` (ValueError unless it is an ``inprocess`` bus)."""
+        tap = open_tap(bus)
+        if not isinstance(tap, InProcessBus):
+            tap.shutdown()
+            raise ValueError(f"only an in-process bus can hand its frames over, not a {type(bus).__name__}")
+        return cls(tap, log_time_now - bus_time(tap))
+
+    def take(self) -> list[CapturedFrame]:
+        """Every frame heard since the last call, oldest first."""
+        queue, offset = self.tap.take_all(), self.offset_s
+        self.frames += len(queue)
+        return [(m.timestamp + offset, m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in queue]
+
+    def stop(self) -> list[CapturedFrame]:
+        """The frames still to hand over; the tap is closed."""
+        try:
+            return self.take()
+        finally:
+            self.tap.shutdown()
+
+
+class FrameLog:
+    """Writes handed-over frames into ``path`` with python-can's ``Logger`` (the format from the suffix)."""
+
+    def __init__(self, path: Path | str, channel: str) -> None:
+        self._writer = can.Logger(Path(path))
+        self.channel = channel
+        self.frames = 0
+
+    def write(self, frames: list[CapturedFrame]) -> None:
+        for timestamp, arbitration_id, extended, data in frames:
+            self._writer.on_message_received(can.Message(timestamp=timestamp, arbitration_id=arbitration_id,
+                                                         is_extended_id=extended, data=data, channel=self.channel))
+        self.frames += len(frames)
+
+    def close(self) -> int:
+        self._writer.stop()
+        return self.frames

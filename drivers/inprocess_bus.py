@@ -96,6 +96,11 @@ class InProcessBus(can.BusABC):
             if not self._open:
                 return None
 
+    def take_all(self) -> list[can.Message]:
+        """Every unread frame at once, oldest first (the filters are not applied: for a tap)."""
+        popleft = self._queue.popleft  # atomic: a sender in another thread may append meanwhile
+        return [popleft() for _ in range(len(self._queue))]
+
     def shutdown(self) -> None:
         if self._open:
             self._open = False

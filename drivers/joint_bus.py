@@ -19,7 +19,7 @@ from typing import NamedTuple
 import can
 import numpy as np
 
-from drivers.can_capture import CanCapture
+from drivers.can_capture import CanCapture, CapturedFrame, HandedOverCapture
 from drivers.can_endpoint import CanBusError, CanEndpoint, EndpointStats
 from drivers.joint_protocol import Frame, JointProtocol, Status
 from drivers.joint_spec import CanChannel, JointBusSpec, JointModule
@@ -118,7 +118,7 @@ class JointBus(CanEndpoint):
         # (node, track, index into phi_1..phi_{N-1}, or None for a vertical module: it gets 0)
         self._reference_slots = [(node, track, track.module.joint - 1 if track.module.axis == "horizontal" else None)
                                  for node, track in self._tracks.items()]
-        self._capture: CanCapture | None = None
+        self._capture: CanCapture | HandedOverCapture | None = None
         super().__init__(BusStats(), bus=bus, channel=channel, protocol=protocol)
 
     # --- sending --------------------------------------------------------------------------
@@ -226,9 +226,29 @@ class JointBus(CanEndpoint):
             return False
         return True
 
+    def hand_over_capture(self, log_time_now: float) -> str | None:
+        """Capture every frame on an ``inprocess`` bus for another process to write (:meth:`take_captured`,
+        stamped on the clock that reads ``log_time_now`` now); the channel's name, or None (and no
+        capture) for any other bus."""
+        self.stop_capture()
+        try:
+            capture = HandedOverCapture.start(self.bus, log_time_now)
+        except ValueError:
+            return None
+        self._capture = capture
+        return capture.channel
+
+    def take_captured(self) -> list[CapturedFrame]:
+        """The frames a handed-over capture heard since the last call (none for any other capture)."""
+        return self._capture.take() if isinstance(self._capture, HandedOverCapture) else []
+
     def stop_capture(self) -> int | None:
-        """End the capture; the number of frames it wrote (None: there was none)."""
+        """End the capture; the number of frames it wrote or handed over (None: there was none). What a
+        handed-over capture heard since the last :meth:`take_captured` is dropped."""
         capture, self._capture = self._capture, None
+        if isinstance(capture, HandedOverCapture):
+            capture.stop()
+            return capture.frames
         return None if capture is None else capture.stop()
 
     def close(self) -> None:

@@ -8,6 +8,11 @@ on the machine's other core. That process owns the MCAP file: it writes the reco
 writes their Foxglove view (:class:`mamba_hil.foxglove_view.FoxgloveView`), puts complete chunks on
 disk when told to flush, and completes the file at the end.
 
+The run's CAN capture can go the same way (:meth:`LogWriter.open_can_log`, :meth:`LogWriter.add_can_frames`):
+the frames an in-process bus carried, written into ``can.log`` by the writer with python-can's Logger
+(``drivers.can_capture.FrameLog``, given to :func:`serve` by the writer's entry point
+``mamba_hil.runners.log_process``, the application layer, which may use the drivers).
+
 What a kill loses: if the run's process dies, even by SIGKILL, the writer reads the end of the pipe,
 writes every record it was sent and completes the file, so the log loses at most the tick in
 progress. If both die at once (SIGKILL to the process group), the file holds what was last flushed, at
@@ -23,12 +28,12 @@ import fcntl
 import logging
 import math
 import pickle
-import signal
 import struct
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any, BinaryIO
+from collections.abc import Callable
+from typing import Any, BinaryIO, Protocol
 
 import orjson
 
@@ -43,10 +48,23 @@ PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux's default maximum): seconds o
 CLOSE_TIMEOUT_S = 60.0  # how long close() waits for the writer to complete the file
 
 
+WRITER_MODULE = "mamba_hil.runners.log_process"  # the writer's entry point (python -m)
+
+
 class _Op(enum.IntEnum):
     RECORD = 0  # (RECORD, channel, data, t, derive): one checked and encoded message
     FLUSH = 1  # put the records so far on disk as complete chunks
     CLOSE = 2  # complete the file and report
+    CAN_LOG = 3  # (CAN_LOG, path, channel): open the CAN capture's file
+    CAN_FRAMES = 4  # (CAN_FRAMES, frames): (timestamp, id, extended, data) tuples into it
+
+
+class FrameSink(Protocol):
+    """Where handed-over CAN frames go (drivers.can_capture.FrameLog)."""
+
+    def write(self, frames: list) -> None: ...
+
+    def close(self) -> int: ...
 
 
 class LogFile:
@@ -93,10 +111,13 @@ class LogFile:
         return {"counts": dict(self.recorder.counts), "view_errors": self.view_errors}
 
 
-def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO) -> None:
+def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
+          frame_log: Callable[[str, str], FrameSink] | None = None) -> None:
     """Write the records read from ``source`` into ``path`` until CLOSE or the end of the pipe, then
-    complete the file and send the report to ``reply``."""
+    complete the file and send the report to ``reply``. ``frame_log(path, channel)`` opens the CAN
+    capture's file when the run hands its frames over."""
     log = LogFile(path, start_epoch_ns)
+    frames: FrameSink | None = None
     try:
         while True:
             header = source.read(_LENGTH.size)
@@ -109,12 +130,17 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO) -> 
             for op in ops:
                 if op[0] == _Op.RECORD:
                     log.add(*op[1:])
+                elif op[0] == _Op.CAN_FRAMES and frames is not None:
+                    frames.write(op[1])
                 elif op[0] == _Op.FLUSH:
                     log.flush()
+                elif op[0] == _Op.CAN_LOG and frame_log is not None:
+                    frames = frame_log(*op[1:])
             if ops and ops[-1][0] == _Op.CLOSE:
                 break
     finally:
         report = log.close()
+        report["can_frames"] = None if frames is None else frames.close()
         try:
             reply.write(pickle.dumps(report))
             reply.flush()
@@ -137,12 +163,13 @@ class LogWriter(CheckedChannels):
         self.start_epoch_ns = start_epoch_ns
         self.counts: dict[str, int] = dict.fromkeys([*ch.SCHEMAS, *FOXGLOVE_SCHEMAS], 0)
         self.view_errors = 0
+        self.can_frames: int | None = None  # frames the writer put into the CAN log (after close)
         self.failed = False
         self._flush_interval_s = flush_interval_s
         self._last_flush = -math.inf
         self._ops: list[tuple] = []
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "mamba_hil.log_writer", str(self.path), str(start_epoch_ns)],
+            [sys.executable, "-m", WRITER_MODULE, str(self.path), str(start_epoch_ns)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         assert self._process.stdin is not None and self._process.stdout is not None
         self._pipe, self._reply = self._process.stdin, self._process.stdout
@@ -154,6 +181,17 @@ class LogWriter(CheckedChannels):
     def _add(self, channel: str, data: bytes, t: float, derive: bool = True) -> None:
         self._ops.append((_Op.RECORD, channel, data, t, derive))
         self.counts[channel] += 1
+
+    def open_can_log(self, path: Path | str, channel: str) -> None:
+        """The writer writes the CAN frames handed over from now on into ``path``."""
+        with self._lock:
+            self._ops.append((_Op.CAN_LOG, str(path), channel))
+
+    def add_can_frames(self, frames: list) -> None:
+        """CAN frames for the file of :meth:`open_can_log`, sent with the next batch."""
+        if frames:
+            with self._lock:
+                self._ops.append((_Op.CAN_FRAMES, frames))
 
     def flush_if_due(self, wall_now: float) -> None:
         """Hand the records so far to the writer (once a tick); ask it to put them on disk as complete
@@ -181,6 +219,7 @@ class LogWriter(CheckedChannels):
             try:
                 report = pickle.loads(self._reply.read())  # noqa: S301 - our own child's report
                 self.counts, self.view_errors = report["counts"], report["view_errors"]
+                self.can_frames = report["can_frames"]
             except (EOFError, OSError, pickle.UnpicklingError, KeyError):
                 self._fail("the log writer ended without its report")
             finally:
@@ -212,15 +251,3 @@ class LogWriter(CheckedChannels):
         if not self.failed:
             self.failed = True
             LOG.error("%s: %s is incomplete (exit status %s)", why, self.path, self._process.poll())
-
-
-def main(argv: list[str]) -> int:
-    path, start_epoch_ns = argv
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)  # the run's process stops in order and closes the pipe
-    serve(path, int(start_epoch_ns), sys.stdin.buffer, sys.stdout.buffer)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from drivers.can_capture import FrameLog
 from drivers.joint_bus import JointBus
 from drivers.joint_protocol import DBC_PATH
 from mamba_hil import run_folder
@@ -40,30 +41,40 @@ def _stamp(line: str) -> float:
     return float(line.split(")", 1)[0].lstrip("("))
 
 
-def test_every_frame_of_both_ends_is_in_the_log_with_its_send_time_on_the_log_clock(tmp_path):
+def capture_traffic(tmp_path, handed_over: bool, log_offset: float) -> tuple[Path, int, int]:
+    """50 ticks of references and status on an in-process bus, captured by a thread of this process or
+    handed over to a FrameLog (what the run's log writer process does); (log, frames written, frames sent)."""
     now = {"t": 0.0}
     channel = f"capture-{uuid.uuid4().hex}"
     daemon_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"])
     modules_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"])
     bus = JointBus(joint_bus_spec(ROBOT), bus=daemon_end, clock=lambda: now["t"])
     modules = EmulatedModules(ROBOT, StillPlant(), bus=modules_end)
-    log = tmp_path / "can.log"
-    log_offset = 1_500_000_000.0  # the log's clock reads this at bus time 0 (an epoch-based time base)
+    log = tmp_path / ("handed-over.log" if handed_over else "can.log")
+    frame_log = FrameLog(log, bus.hand_over_capture(log_offset)) if handed_over else None
     try:
-        assert bus.start_capture(log, log_time_now=log_offset)
+        assert frame_log is not None or bus.start_capture(log, log_time_now=log_offset)
         for k in range(50):
             now["t"] = 0.02 * k
             bus.poll()
             bus.send_references(np.zeros(ROBOT.n_joints))
             modules.tick(now["t"])
-        written = bus.stop_capture()
+            if frame_log is not None:
+                frame_log.write(bus.take_captured())
+        written = bus.stop_capture() if frame_log is None else frame_log.close()
     finally:
         bus.close()
         modules.close()
         daemon_end.shutdown()
         modules_end.shutdown()
+    return log, written, bus.stats.tx + modules.stats.tx
+
+
+def test_every_frame_of_both_ends_is_in_the_log_with_its_send_time_on_the_log_clock(tmp_path):
+    log_offset = 1_500_000_000.0  # the log's clock reads this at bus time 0 (an epoch-based time base)
+    log, written, sent = capture_traffic(tmp_path, handed_over=False, log_offset=log_offset)
     lines = _lines(log)
-    assert written == len(lines) == bus.stats.tx + modules.stats.tx == 50 * 2 * len(ROBOT.modules)
+    assert written == len(lines) == sent == 50 * 2 * len(ROBOT.modules)
     stamps = [_stamp(line) for line in lines]
     assert stamps == sorted(stamps)
     assert stamps[0] == pytest.approx(log_offset, abs=1e-6) and stamps[-1] == pytest.approx(log_offset + 0.98, abs=1e-6)
@@ -71,6 +82,17 @@ def test_every_frame_of_both_ends_is_in_the_log_with_its_send_time_on_the_log_cl
     first_tick = ids[: 2 * len(ROBOT.modules)]
     assert first_tick == [DB.get_message_by_name(f"JointRef_{m.node_id:02d}").frame_id for m in ROBOT.modules] + [
         DB.get_message_by_name(f"JointStatus_{m.node_id:02d}").frame_id for m in ROBOT.modules]
+
+
+def test_frames_handed_over_to_another_writer_make_the_same_file(tmp_path):
+    """The in-process bus's frames handed over (to the log writer's process in a run) give the file
+    that the capture thread writes, line for line."""
+    threaded, _, _ = capture_traffic(tmp_path, handed_over=False, log_offset=1_500_000_000.0)
+    handed, written, sent = capture_traffic(tmp_path, handed_over=True, log_offset=1_500_000_000.0)
+    assert written == sent == 50 * 2 * len(ROBOT.modules)
+    channel = lambda line: line.split()[1]  # noqa: E731 - each traffic run has its own channel name
+    assert [line.replace(channel(line), "") for line in _lines(handed)] == [
+        line.replace(channel(line), "") for line in _lines(threaded)]
 
 
 def test_a_bus_that_cannot_be_tapped_runs_without_a_capture(tmp_path, caplog):

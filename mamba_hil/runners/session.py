@@ -87,8 +87,14 @@ class DaemonCore:
         self.recorder = LogWriter(self.run_dir / "run.mcap", start_epoch_ns=time_base.start_epoch_ns)
         self.outputs = RunOutputs(self.recorder, observers)  # the recorder, the service log, the live view
         self.outputs.write(ch.MISSION, ch.mission_message(mission), self.clock())
-        # on the MCAP's clock: Unix time, the run's start + t
-        bus.start_capture(self.run_dir / run_folder.CAN_LOG_NAME, time_base.epoch_ns(self.clock()) * 1e-9)
+        # can.log on the MCAP's clock (Unix time, the run's start + t): an in-process bus hands its frames to
+        # the log writer's process, any other bus is read by a capture thread of this process
+        can_log, log_now = self.run_dir / run_folder.CAN_LOG_NAME, time_base.epoch_ns(self.clock()) * 1e-9
+        handed_over = bus.hand_over_capture(log_now)
+        if handed_over is not None:
+            self.recorder.open_can_log(can_log, handed_over)
+        else:
+            bus.start_capture(can_log, log_now)
         self.loop = ControlLoop(mission, sink=self.outputs)
         self.timing = TimingStats(1.0 / mission.scenario.control.rate_hz)
         bus.take_received()  # statuses from before this run (a persistent daemon between runs) are not its own
@@ -158,6 +164,7 @@ class DaemonCore:
         self.outputs.write(ch.JOINT_REFS, {"t": now, "enable": command.enable, "horizontal": sent,
                                             "vertical": self._vertical_refs}, now)
         self._log_module_status(now)
+        self.recorder.add_can_frames(self.bus.take_captured())
         self.last_command = command
         self._ticks += 1
         if self.telemetry is not None and self._ticks % TELEMETRY_EVERY == 0:
@@ -185,7 +192,9 @@ class DaemonCore:
     # ----- the end of a run ------------------------------------------------------------------
     def finish(self, extra: dict | None = None) -> dict:
         """Close the log, write summary.json and redraw the plots from the log alone."""
+        self.recorder.add_can_frames(self.bus.take_captured())
         self.outputs.close()
+        captured = self.bus.stop_capture()
         summary = {
             "scenario": self.mission.name,
             **self.loop.summary.result(),
@@ -197,7 +206,7 @@ class DaemonCore:
             "poses_rejected": self.loop.stats.poses_rejected,
             "guidance_updates": self.loop.stats.guidance_updates,
             "bus": dict(vars(self.bus.stats)),
-            "can_log_frames": self.bus.stop_capture(),
+            "can_log_frames": captured if self.recorder.can_frames is None else self.recorder.can_frames,
             "log_counts": dict(self.recorder.counts),
             "log_view_errors": self.outputs.errors + self.recorder.view_errors,
             **(extra or {}),
