@@ -54,7 +54,7 @@ WRITER_MODULE = "mamba_hil.runners.log_process"  # the writer's entry point (pyt
 class _Op(enum.IntEnum):
     RECORD = 0  # (RECORD, channel, data, t, derive): one checked and encoded message
     FLUSH = 1  # put the records so far on disk as complete chunks
-    CLOSE = 2  # complete the file and report
+    CLOSE = 2  # (CLOSE, figures_dir): complete the file, report, then draw the run's figures (None: none)
     CAN_LOG = 3  # (CAN_LOG, path, channel): open the CAN capture's file
     CAN_FRAMES = 4  # (CAN_FRAMES, frames): (timestamp, id, extended, data) tuples into it
 
@@ -112,12 +112,15 @@ class LogFile:
 
 
 def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
-          frame_log: Callable[[str, str], FrameSink] | None = None) -> None:
+          frame_log: Callable[[str, str], FrameSink] | None = None,
+          draw_figures: Callable[[str], list[str]] | None = None) -> None:
     """Write the records read from ``source`` into ``path`` until CLOSE or the end of the pipe, then
     complete the file and send the report to ``reply``. ``frame_log(path, channel)`` opens the CAN
-    capture's file when the run hands its frames over."""
+    capture's file when the run hands its frames over; ``draw_figures(run_dir)`` draws the run's figures
+    from the completed file when CLOSE asks for them, and a second report says how that went."""
     log = LogFile(path, start_epoch_ns)
     frames: FrameSink | None = None
+    figures_dir: str | None = None
     try:
         while True:
             header = source.read(_LENGTH.size)
@@ -137,15 +140,25 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
                 elif op[0] == _Op.CAN_LOG and frame_log is not None:
                     frames = frame_log(*op[1:])
             if ops and ops[-1][0] == _Op.CLOSE:
+                figures_dir = ops[-1][1]
                 break
     finally:
         report = log.close()
         report["can_frames"] = None if frames is None else frames.close()
+        _report(reply, report)
+    if figures_dir is not None and draw_figures is not None:
         try:
-            reply.write(pickle.dumps(report))
-            reply.flush()
-        except OSError:
-            pass  # nobody to tell: the run's process is gone
+            _report(reply, {"figures": draw_figures(figures_dir)})
+        except Exception as exc:  # noqa: BLE001 - told to the run's process, which logs it
+            _report(reply, {"figures_error": f"{type(exc).__name__}: {exc}"})
+
+
+def _report(reply: BinaryIO, report: dict[str, Any]) -> None:
+    try:
+        reply.write(pickle.dumps(report))
+        reply.flush()
+    except OSError:
+        pass  # nobody to tell: the run's process is gone
 
 
 class LogWriter(CheckedChannels):
@@ -165,6 +178,7 @@ class LogWriter(CheckedChannels):
         self.view_errors = 0
         self.can_frames: int | None = None  # frames the writer put into the CAN log (after close)
         self.failed = False
+        self._figures_pending = False
         self._flush_interval_s = flush_interval_s
         self._last_flush = -math.inf
         self._ops: list[tuple] = []
@@ -204,31 +218,55 @@ class LogWriter(CheckedChannels):
                 self._last_flush = wall_now
             self._send()
 
-    def close(self) -> None:
-        """Send what is left, let the writer complete the file and take its counts."""
+    def close(self, figures_dir: Path | str | None = None) -> None:
+        """Send what is left, let the writer complete the file and take its counts. With ``figures_dir``
+        the writer then draws the run's figures there from the file: :meth:`wait_for_figures`."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._ops.append((_Op.CLOSE,))
+            self._ops.append((_Op.CLOSE, None if figures_dir is None else str(figures_dir)))
             self._send()
             try:
                 self._pipe.close()
             except OSError:
                 pass
-            try:
-                report = pickle.loads(self._reply.read())  # noqa: S301 - our own child's report
+            report = self._read_report()
+            if report is not None:
                 self.counts, self.view_errors = report["counts"], report["view_errors"]
                 self.can_frames = report["can_frames"]
-            except (EOFError, OSError, pickle.UnpicklingError, KeyError):
-                self._fail("the log writer ended without its report")
-            finally:
-                self._reply.close()
-            try:
-                self._process.wait(timeout=CLOSE_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self._process.kill()
-                self._fail(f"the log writer did not finish within {CLOSE_TIMEOUT_S:g} s")
+            self._figures_pending = figures_dir is not None and report is not None
+            if not self._figures_pending:
+                self._end()
+
+    def wait_for_figures(self) -> list[str] | None:
+        """The paths of the figures the writer drew after :meth:`close`; None if it could not (logged)."""
+        if not self._figures_pending:
+            return None
+        self._figures_pending = False
+        report = self._read_report()
+        self._end()
+        if report is None:
+            return None
+        if "figures_error" in report:
+            LOG.error("the run's figures could not be drawn from %s: %s", self.path, report["figures_error"])
+            return None
+        return report["figures"]
+
+    def _read_report(self) -> dict[str, Any] | None:
+        try:
+            return pickle.load(self._reply)  # noqa: S301 - our own child's report
+        except (EOFError, OSError, pickle.UnpicklingError):
+            self._fail("the log writer ended without its report")
+            return None
+
+    def _end(self) -> None:
+        self._reply.close()
+        try:
+            self._process.wait(timeout=CLOSE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._fail(f"the log writer did not finish within {CLOSE_TIMEOUT_S:g} s")
 
     def __enter__(self) -> "LogWriter":
         return self

@@ -7,6 +7,7 @@ drawing is safe from any thread and never opens a window.
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -188,6 +189,18 @@ def phi0_figure(log: RunLog) -> Figure:
     ax.grid(True, linewidth=0.4, alpha=0.6)
     _legend(ax, loc="upper right", fontsize=8)
     return fig
+
+
+def prepare() -> None:
+    """Load what the first figure would load (fonts, the text layout, the PNG writer): a process that
+    draws a run's figures at its end calls it while the run goes on."""
+    fig = Figure(figsize=(2, 1), layout="constrained")
+    ax = fig.add_subplot()
+    ax.plot([0.0, 1.0], [0.0, 1.0], label=r"$\phi_0$")
+    ax.set_xlabel("t [s]")
+    ax.set_title("prepare")
+    ax.legend(fontsize=8)
+    fig.savefig(io.BytesIO(), format="png", dpi=_DPI)
 
 
 def save_figures(log: RunLog, out_dir: Path | str) -> list[Path]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 from mamba_hil import run_events
@@ -45,6 +46,7 @@ class RunOutputs:
                 LOG.exception("run outputs: passing on %s failed (further failures are counted)", channel)
         return True
 
-    def close(self) -> None:
-        """Close the run log (the MCAP is then complete)."""
-        self.recorder.close()
+    def close(self, figures_dir: Path | None = None) -> None:
+        """Close the run log (the MCAP is then complete); with ``figures_dir`` its writer draws the run's
+        figures there next (``recorder.wait_for_figures``)."""
+        self.recorder.close(figures_dir)

@@ -15,7 +15,7 @@ import time
 from mcap.reader import make_reader
 
 from mamba_hil import log_channels as ch
-from mamba_hil import runlog
+from mamba_hil import plots, runlog
 from mamba_hil.log_writer import LogFile, LogWriter
 from mamba_hil.recording import CheckedChannels, encode_json
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
@@ -121,3 +121,24 @@ def test_records_are_encoded_as_the_recorder_encodes_them(tmp_path):
     writer.write(ch.CONTROL, message, 0.5)
     writer.close()
     assert [data for topic, _, data in records(tmp_path / "run.mcap") if topic == ch.CONTROL] == [encode_json(message)]
+
+
+def test_the_writer_draws_the_figures_from_the_completed_file(tmp_path):
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+    for channel, message, t in run_messages()[:-1]:
+        writer.write(channel, message, t)
+    writer.close(figures_dir=tmp_path)
+    figures = writer.wait_for_figures()
+    assert sorted(os.path.basename(f) for f in figures) == sorted(plots.FIGURE_NAMES)
+    assert all(os.path.getsize(f) > 1000 for f in figures)
+    assert runlog.load(tmp_path / "run.mcap").complete
+
+
+def test_figures_that_cannot_be_drawn_are_reported_not_raised(tmp_path, caplog):
+    blocked = tmp_path / "not-a-directory"
+    blocked.write_text("a file where the figures would go")
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+    writer.write(*run_messages()[0])
+    writer.close(figures_dir=blocked)
+    assert writer.wait_for_figures() is None and not writer.failed
+    assert "figures could not be drawn" in caplog.text

@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from mamba_hil import log_channels as ch
-from mamba_hil import plots, run_folder, runlog
+from mamba_hil import run_folder, runlog
 from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from mamba_hil.log_writer import LogWriter
@@ -191,9 +191,9 @@ class DaemonCore:
 
     # ----- the end of a run ------------------------------------------------------------------
     def finish(self, extra: dict | None = None) -> dict:
-        """Close the log, write summary.json and redraw the plots from the log alone."""
+        """Close the log, write summary.json; the plots are drawn from the log alone (by the log writer)."""
         self.recorder.add_can_frames(self.bus.take_captured())
-        self.outputs.close()
+        self.outputs.close(figures_dir=self.run_dir)  # the log writer draws the figures from the file next
         captured = self.bus.stop_capture()
         summary = {
             "scenario": self.mission.name,
@@ -213,7 +213,10 @@ class DaemonCore:
         }
         summary["outcome"] = judge(summary, self.loop.stop, self.loop.started).as_dict()
         run_folder.write_summary(self.run_dir, summary)
-        plots.save_figures(runlog.load(self.run_dir, plots.CHANNELS), self.run_dir)
+        if self.recorder.wait_for_figures() is None and self.recorder.failed:  # no writer: draw them here
+            from mamba_hil import plots  # matplotlib, only then: the daemon's process does without it
+
+            plots.save_figures(runlog.load(self.run_dir, plots.CHANNELS), self.run_dir)
         return summary
 
 
