@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mcap.exceptions import McapError
 
-from mamba_hil import plots, runlog
+from mamba_hil import runlog
 from mamba_hil.commands.startup import check_writable_dir
 
 
@@ -23,6 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mamba_hil import plots  # matplotlib: imported by the one command that draws in its own process
+
     if args.out is not None:
         check_writable_dir(args.out, "the figures", "--out")
     path = runlog.log_path(args.run_dir)
