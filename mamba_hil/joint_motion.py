@@ -41,8 +41,9 @@ class JointMotionMonitor:
         """0-based indices of the joints that are stuck over the full window (none until it is full)."""
         if self._k < len(self._refs):
             return []
-        ref_range = np.ptp(self._refs, axis=0)
-        moved = np.ptp(self._measured, axis=0)  # NaN for a joint with a stale report: never stuck
+        refs, measured = self._refs, self._measured  # ranges as max - min (np.ptp's own formula, without its wrappers)
+        ref_range = refs.max(axis=0) - refs.min(axis=0)
+        moved = measured.max(axis=0) - measured.min(axis=0)  # NaN for a joint with a stale report: never stuck
         with np.errstate(invalid="ignore"):
             stuck = (ref_range >= self.min_reference_range) & (moved < self.min_motion_ratio * ref_range)
         return np.flatnonzero(stuck).tolist()
