@@ -21,6 +21,7 @@ from mcap.stream_reader import StreamReader
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
+from mamba_hil.log_writer import WRITER_MODULE
 from run_support import cli, free_port, wait_for_state, wait_until_complete
 
 REPO = Path(__file__).resolve().parents[1]
@@ -81,9 +82,9 @@ def run_queue_wait_s(pid: int) -> float:
 
 
 def log_writer_pid(daemon_pid: int) -> int:
-    """The daemon's log writer process (python -m mamba_hil.log_writer)."""
+    """The daemon's log writer process (python -m WRITER_MODULE)."""
     for child in Path(f"/proc/{daemon_pid}/task/{daemon_pid}/children").read_text().split():
-        if b"mamba_hil.log_writer" in Path(f"/proc/{child}/cmdline").read_bytes():
+        if WRITER_MODULE.encode() in Path(f"/proc/{child}/cmdline").read_bytes():
             return int(child)
     raise AssertionError(f"no log writer among the children of {daemon_pid}")
 
