@@ -64,13 +64,18 @@ def straight_state(params: PlantParams, cm: np.ndarray, heading: np.ndarray) -> 
 
 
 class BatchPlant:
-    """``count`` independent robots with the same parameters, stepped together."""
+    """``count`` independent robots with the same parameters, stepped together; each in its own ocean
+    current (``currents``, (count, 2) m/s; default: every robot in ``params.current``)."""
 
-    def __init__(self, params: PlantParams, count: int = 1) -> None:
+    def __init__(self, params: PlantParams, count: int = 1, currents: np.ndarray | None = None) -> None:
         if count < 1:
             raise ValueError("count must be at least 1")
         self.params = params
         self.count = count
+        drift = params.current_vector if currents is None else np.asarray(currents, dtype=float)
+        self.currents = np.array(np.broadcast_to(drift, (count, 2)), order="C")
+        if not np.isfinite(self.currents).all():
+            raise ValueError("currents must be finite")
         shape = (count, params.n_joints)
         self.servo_on = np.ones(shape, dtype=bool)
         self.locked = np.zeros(shape, dtype=bool)
@@ -135,7 +140,8 @@ class BatchPlant:
         while remaining > 0:
             reference = self.references.update(self.t)
             run = 1 if self.references.pending else remaining
-            kernel.servo_rk4_batch(self._constants, y, reference, self.servo_on, self.locked, self.params.step_s, run)
+            kernel.servo_rk4_batch(self._constants, y, reference, self.servo_on, self.locked, self.currents,
+                                   self.params.step_s, run)
             self.steps += run
             remaining -= run
         self.y = y

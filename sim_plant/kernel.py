@@ -3,9 +3,10 @@
 The equations are those of :mod:`sim_plant.newton_euler` (see there): the O(N) elimination of the
 joint forces, written as loops over links and joints whose innermost loop runs over a block of up to
 ``LANES`` robots stored side by side (arrays (N, lanes)), so that the compiler can use SIMD across
-robots. Locked joints follow a prescribed phi'' (zero: a stuck joint): the accelerations are affine
-in the joint torques, so the extra torques of the locked joints solve a small symmetric positive
-definite system built from the unit-torque responses. :mod:`sim_plant.dynamics` (closed form) stays
+robots. The robots share the model's constants; each has its own ocean current (rows of ``current``).
+Locked joints follow a prescribed phi'' (zero: a stuck joint): the accelerations are affine in the
+joint torques, so the extra torques of the locked joints solve a small symmetric positive definite
+system built from the unit-torque responses. :mod:`sim_plant.dynamics` (closed form) stays
 the reference; ``tests/test_plant_kernel.py`` checks that both agree.
 
 The stepper is compiled when this module is imported, :func:`accelerations` on its first call; both
@@ -24,19 +25,19 @@ from sim_plant.params import PlantParams
 compiled = njit(cache=True, error_model="numpy")
 
 # Layout of the constants vector (see :func:`constants`).
-HALF_LENGTH, MASS, C_T, C_N, KAPPA, IOTA, LAMBDA_2, LAMBDA_3, CURRENT_X, CURRENT_Y, KP, KD, TORQUE_LIMIT = range(13)
+HALF_LENGTH, MASS, C_T, C_N, KAPPA, IOTA, LAMBDA_2, LAMBDA_3, KP, KD, TORQUE_LIMIT = range(11)
 # Rows of the block workspace (each N x lanes): link terms, then per joint the pivots and multipliers.
 S, C, SQ, VX, VY, SHIFT, A0X, A0Y, DD0, BX, BY, HX, HY, IXX, IXY, IYY, WXX, WXY, WYX, WYY, ZERO = range(21)
 LANES = 64  # robots per block: the innermost loops run over them, side by side in memory
 
 
 def constants(params: PlantParams) -> np.ndarray:
-    """The model and servo numbers the kernels read, in the order of the layout above."""
+    """The model and servo numbers the kernels read, in the order of the layout above (the current is per robot)."""
     f, m = params.fluid, params.link_mass
     return np.array(
         [
             params.half_length, m, f.c_t, f.c_n, f.mu_n / (m + f.mu_n), 1.0 / (params.link_inertia + f.lambda_1),
-            f.lambda_2, f.lambda_3, params.current[0], params.current[1],
+            f.lambda_2, f.lambda_3,
             params.servo.kp, params.servo.kd, params.servo.torque_limit,
         ]
     )
@@ -50,14 +51,18 @@ def accelerations(
     u: np.ndarray,
     lock: np.ndarray | None = None,
     phi_ddot: np.ndarray | None = None,
+    current: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """theta'' and p'' as :func:`sim_plant.dynamics.accelerations` gives them (any leading axes)."""
+    """theta'' and p'' as :func:`sim_plant.dynamics.accelerations` gives them (any leading axes); the
+    current is ``params.current`` unless given per robot."""
     n, lead = params.n_links, np.shape(theta)[:-1]
     lock = False if lock is None else lock
     phi_ddot = 0.0 if phi_ddot is None else phi_ddot
+    current = params.current_vector if current is None else current
     rows = [_rows(a, lead, width) for a, width in ((theta, n), (dtheta, n), (dp, 2), (u, n - 1), (phi_ddot, n - 1))]
     ddtheta, ddp = np.empty_like(rows[0]), np.empty_like(rows[2])
-    accelerations_batch(constants(params), *rows[:4], _rows(lock, lead, n - 1, np.bool_), rows[4], ddtheta, ddp)
+    accelerations_batch(constants(params), *rows[:4], _rows(lock, lead, n - 1, np.bool_), rows[4], _rows(current, lead, 2),
+                        ddtheta, ddp)
     return ddtheta.reshape(lead + (n,)), ddp.reshape(lead + (2,))
 
 
@@ -67,8 +72,9 @@ def _rows(a: np.ndarray | float, lead: tuple[int, ...], width: int, dtype: type 
 
 
 @compiled
-def _drag_and_torque(k, theta, dtheta, dpx, dpy, u, w):
-    """sin, cos, theta'^2 and the accelerations without joint forces: a0 (drag), dd0 (torques)."""
+def _drag_and_torque(k, theta, dtheta, dpx, dpy, u, current, w):
+    """sin, cos, theta'^2 and the accelerations without joint forces: a0 (drag), dd0 (torques); the
+    drag acts on the velocity relative to each robot's current (2, lanes)."""
     n, lanes = theta.shape
     l, m, kappa, iota = k[HALF_LENGTH], k[MASS], k[KAPPA], k[IOTA]
     s, c, sq, vx, vy, shift = w[S], w[C], w[SQ], w[VX], w[VY], w[SHIFT]
@@ -89,8 +95,8 @@ def _drag_and_torque(k, theta, dtheta, dpx, dpy, u, w):
             shift[0, r] += vx[i, r]
             shift[1, r] += vy[i, r]
     for r in range(lanes):
-        shift[0, r] = dpx[r] - shift[0, r] / n - k[CURRENT_X]
-        shift[1, r] = dpy[r] - shift[1, r] / n - k[CURRENT_Y]
+        shift[0, r] = dpx[r] - shift[0, r] / n - current[0, r]
+        shift[1, r] = dpy[r] - shift[1, r] / n - current[1, r]
     for i in range(n):
         for r in range(lanes):
             rx, ry = vx[i, r] + shift[0, r], vy[i, r] + shift[1, r]
@@ -246,10 +252,10 @@ def _scratch(n, lanes):
 
 
 @compiled
-def _block_accelerations(k, theta, dtheta, dpx, dpy, u, lock, target, scratch, ddtheta, ddp):
+def _block_accelerations(k, theta, dtheta, dpx, dpy, u, lock, target, current, scratch, ddtheta, ddp):
     """theta'' (N, lanes) and p'' (2, lanes) of a block of robots, robots along the last axis."""
     w, _, response, response_p, gram = scratch
-    _drag_and_torque(k, theta, dtheta, dpx, dpy, u, w)
+    _drag_and_torque(k, theta, dtheta, dpx, dpy, u, current, w)
     _factor(k, w)
     _joint_forces(k, w, w[A0X], w[A0Y], w[DD0], w[SQ])
     _accelerate(k, w, w[A0X], w[A0Y], w[DD0], ddtheta, ddp)
@@ -258,8 +264,8 @@ def _block_accelerations(k, theta, dtheta, dpx, dpy, u, lock, target, scratch, d
 
 
 @compiled
-def accelerations_batch(k, theta, dtheta, dp, u, lock, target, ddtheta, ddp):
-    """theta'' (B, N) and p'' (B, 2) into ``ddtheta``, ``ddp`` for B robots (rows)."""
+def accelerations_batch(k, theta, dtheta, dp, u, lock, target, current, ddtheta, ddp):
+    """theta'' (B, N) and p'' (B, 2) into ``ddtheta``, ``ddp`` for B robots (rows) in their currents (B, 2)."""
     count, n = theta.shape
     for start in range(0, count, LANES):
         rows = slice(start, min(start + LANES, count))
@@ -269,7 +275,7 @@ def accelerations_batch(k, theta, dtheta, dp, u, lock, target, ddtheta, ddp):
         _block_accelerations(
             k, np.ascontiguousarray(theta[rows].T), np.ascontiguousarray(dtheta[rows].T), dp_t[0], dp_t[1],
             np.ascontiguousarray(u[rows].T), np.ascontiguousarray(lock[rows].T), np.ascontiguousarray(target[rows].T),
-            _scratch(n, lanes), block_dd, block_ddp,
+            np.ascontiguousarray(current[rows].T), _scratch(n, lanes), block_dd, block_ddp,
         )
         ddtheta[rows] = block_dd.T
         ddp[rows] = block_ddp.T
@@ -287,14 +293,15 @@ def _servo_torques(k, y, reference, servo_on, u):
 
 
 # Compiled (or loaded from the cache) when this module is imported, not in the first step of a plant,
-# so that no event loop stalls on it: constants, y, reference, servo_on, lock, h, steps.
-STEPPER_SIGNATURE = "void(float64[::1], float64[:, ::1], float64[:, ::1], boolean[:, ::1], boolean[:, ::1], float64, int64)"
+# so that no event loop stalls on it: constants, y, reference, servo_on, lock, current, h, steps.
+STEPPER_SIGNATURE = ("void(float64[::1], float64[:, ::1], float64[:, ::1], boolean[:, ::1], boolean[:, ::1], float64[:, ::1], "
+                     "float64, int64)")
 
 
 @njit(STEPPER_SIGNATURE, cache=True, error_model="numpy")
-def servo_rk4_batch(k, y, reference, servo_on, lock, h, steps):
+def servo_rk4_batch(k, y, reference, servo_on, lock, current, h, steps):
     """Advance B robots ``y`` (B, 2N+4) in place by ``steps`` classical RK4 steps of ``h`` with the
-    servos on the held ``reference``; locked joints are stuck (phi'' = 0)."""
+    servos on the held ``reference``, each in its current (B, 2); locked joints are stuck (phi'' = 0)."""
     count, size = y.shape
     n = (size - 4) // 2
     weights = np.array([0.5 * h, 0.5 * h, h, 0.0])  # stage q+1 starts at y + weights[q] k_q
@@ -303,6 +310,7 @@ def servo_rk4_batch(k, y, reference, servo_on, lock, h, steps):
         lanes = rows.stop - start
         block, ref = np.ascontiguousarray(y[rows].T), np.ascontiguousarray(reference[rows].T)
         on, lk = np.ascontiguousarray(servo_on[rows].T), np.ascontiguousarray(lock[rows].T)
+        drift = np.ascontiguousarray(current[rows].T)
         scratch = _scratch(n, lanes)
         u, zero = scratch[1], scratch[0][ZERO]
         rates, stage = np.empty((4, size, lanes)), block.copy()
@@ -312,7 +320,7 @@ def servo_rk4_batch(k, y, reference, servo_on, lock, h, steps):
                 _servo_torques(k, stage, ref, on, u)
                 rate[: n + 2] = stage[n + 2 :]
                 _block_accelerations(k, stage[:n], stage[n + 2 : 2 * n + 2], stage[2 * n + 2], stage[2 * n + 3], u, lk, zero,
-                                     scratch, rate[n + 2 : 2 * n + 2], rate[2 * n + 2 :])
+                                     drift, scratch, rate[n + 2 : 2 * n + 2], rate[2 * n + 2 :])
                 for i in range(size):
                     for r in range(lanes):
                         stage[i, r] = block[i, r] + weights[q] * rate[i, r]

@@ -3,19 +3,31 @@
 Poses reach the control loop at the lab's mocap stream rate (with the scenario's mocap noise and
 dropouts), the measured joint angles straight from the plant; the references go straight to the
 servos. It is the dynamic sibling of the kinematic preview and the reference for the wired runs.
+
+Many such runs can share one :class:`sim_plant.batch.BatchPlant` (:class:`DynamicBatch`, what a sweep
+runs): the compiled stepper advances every robot at once, each in its own current, while each robot
+keeps its own ControlLoop, mocap noise and summary, so a robot's run is the run it has alone. A run
+alone (:func:`run_closed_loop`, ``mamba-hil dynamic``) is a batch of one. Missions can share a batch
+when their plants differ at most in the current: the same robot, plant step, control and pose rates
+(:func:`batch_key`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, ModuleHealth, Sink, run_time_limit_s
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil.summary import RunSummary, judge
 from mamba_vocabulary import Stop, StopReason
+from sim_plant.batch import BatchPlant
 from sim_plant.mocap_noise import MocapNoise
-from sim_plant.plant import Plant
+from sim_plant.plant import Plant, mission_params
 
 
 class MocapView:
@@ -35,32 +47,124 @@ class MocapView:
         return PoseSample(t, self.frame, x, y, z, math.remainder(heading, 2 * math.pi))
 
 
-def run_closed_loop(mission: Mission, sink: Sink | None = None) -> tuple[dict, ControlLoop]:
-    """Run the scenario to its end; the summary uses the plant's true CM."""
+def batch_key(mission: Mission) -> Hashable:
+    """Missions with equal keys can run in one batch: the plant without its current, the control
+    period, plant steps per tick and ticks per pose. A ConfigError if the plant step is unstable."""
     s = mission.scenario
-    plant = Plant.for_mission(mission)
-    loop = ControlLoop(mission, sink)
-    mocap = MocapView(mission)
-    truth = RunSummary.for_mission(mission, loop.guidance.path)
     tick = 1.0 / s.control.rate_hz
     substeps = max(1, int(round(tick / s.sim.step_s)))
     pose_every = max(1, int(round(s.control.rate_hz / mission.lab.qtm.stream_rate_hz)))
-    limit_ticks = int(run_time_limit_s(s) / tick)
-    k = 0
-    while not loop.lifecycle.finished and k < limit_ticks:
-        now = k * tick
-        if k % pose_every == 0:
-            loop.on_pose(mocap.sample(now, plant), now, source="sim")
-        command = loop.tick(now, ModuleHealth(plant.joint_angles()))
-        for j, ref in enumerate(command.horizontal, start=1):
-            plant.set_reference(j, float(ref))
-        plant.step(substeps)
-        if not plant.is_finite():
-            loop.fail(now, Stop(StopReason.PLANT_NON_FINITE, f"after {plant.t:.3f} s"))
-        if loop.lifecycle.active:
-            truth.add(now, plant.cm, loop.last_step if k % pose_every == 0 else None)
-        k += 1
-    summary = {**truth.result(), "final_state": loop.state.value, "stop_reason": loop.stop_reason,
-               "stop": None if loop.stop is None else loop.stop.as_dict(), "sim_time_s": round(k * tick, 3)}
-    summary["outcome"] = judge(summary, loop.stop, loop.started).as_dict()
-    return summary, loop
+    return replace(mission_params(mission), current=(0.0, 0.0)), tick, substeps, pose_every
+
+
+@dataclass
+class RobotRun:
+    """One mission's closed loop on one robot of a batch; ``error``: what ended it if it raised."""
+
+    mission: Mission
+    plant: Plant  # the robot's view of the batch
+    loop: ControlLoop
+    limit_ticks: int
+    ticks: int = 0
+    summary: dict | None = None
+    error: Exception | None = None
+
+    def __post_init__(self) -> None:
+        self.mocap = MocapView(self.mission)
+        self.truth = RunSummary.for_mission(self.mission, self.loop.guidance.path)
+
+    @property
+    def running(self) -> bool:
+        return self.error is None and not self.loop.lifecycle.finished and self.ticks < self.limit_ticks
+
+    def control(self, now: float, pose_due: bool, joint_angles: np.ndarray) -> np.ndarray:
+        """The references of this tick (after the pose of this tick, if one is due)."""
+        if pose_due:
+            self.loop.on_pose(self.mocap.sample(now, self.plant), now, source="sim")
+        return self.loop.tick(now, ModuleHealth(joint_angles)).horizontal
+
+    def observe(self, now: float, pose_due: bool, finite: bool, cm: np.ndarray) -> None:
+        """The plant after this tick's steps: a non-finite state aborts, the true CM goes to the summary."""
+        if not finite:
+            self.loop.fail(now, Stop(StopReason.PLANT_NON_FINITE, f"after {self.plant.t:.3f} s"))
+        if self.loop.lifecycle.active:
+            self.truth.add(now, cm, self.loop.last_step if pose_due else None)
+        self.ticks += 1
+
+    def finish(self, tick: float) -> None:
+        loop = self.loop
+        summary = {**self.truth.result(), "final_state": loop.state.value, "stop_reason": loop.stop_reason,
+                   "stop": None if loop.stop is None else loop.stop.as_dict(), "sim_time_s": round(self.ticks * tick, 3)}
+        summary["outcome"] = judge(summary, loop.stop, loop.started).as_dict()
+        self.summary = summary
+
+
+class DynamicBatch:
+    """Missions of one :func:`batch_key` on one BatchPlant, ticked together; each robot's run ends when
+    its own lifecycle (or time limit) ends it, or when its control raises (``error``: the others go on)."""
+
+    def __init__(self, missions: Sequence[Mission], sinks: Sequence[Sink | None] | None = None) -> None:
+        keys = {batch_key(m) for m in missions}
+        if len(keys) != 1:
+            raise ValueError(f"a batch needs missions of one plant, control and pose rate; got {len(keys)} kinds")
+        params, self.tick, self.substeps, self.pose_every = keys.pop()
+        self.plant = BatchPlant(params, len(missions), currents=[m.scenario.sim.current_m_s for m in missions])
+        self.plant.reset(cm=np.array([m.scenario.start.position for m in missions], dtype=float),
+                         heading=np.array([math.radians(m.scenario.start.heading_deg) for m in missions]))
+        sinks = sinks or [None] * len(missions)
+        self.runs = [RobotRun(m, Plant.view(self.plant, i), ControlLoop(m, sink), int(run_time_limit_s(m.scenario) / self.tick))
+                     for i, (m, sink) in enumerate(zip(missions, sinks, strict=True))]
+        self._references = np.zeros((len(missions), params.n_joints))
+        self._running = list(range(len(self.runs)))
+        self.ticks = 0
+        self._retire()
+
+    def _retire(self) -> None:
+        """Finish the runs that ended and drop them from the ticking."""
+        still = [i for i in self._running if self.runs[i].running]
+        if len(still) != len(self._running):
+            for i in sorted(set(self._running) - set(still)):
+                if self.runs[i].error is None:
+                    self.runs[i].finish(self.tick)
+            self._running = still
+
+    def step(self) -> bool:
+        """One control tick of every robot still running and the plant steps after it; False once none is."""
+        runs, running = self.runs, self._running
+        if not running:
+            return False
+        now = self.ticks * self.tick
+        pose_due = self.ticks % self.pose_every == 0
+        angles = self.plant.joint_angles()
+        for i in running:
+            try:
+                self._references[i] = runs[i].control(now, pose_due, angles[i])
+            except Exception as exc:  # noqa: BLE001 - one robot's failure is its result, never the batch's
+                runs[i].error = exc
+        self.plant.set_references(self._references)
+        self.plant.step(self.substeps)
+        finite = np.isfinite(self.plant.y).all(axis=1)
+        cm = self.plant.cm
+        for i in running:
+            if runs[i].error is None:
+                try:
+                    runs[i].observe(now, pose_due, bool(finite[i]), cm[i])
+                except Exception as exc:  # noqa: BLE001
+                    runs[i].error = exc
+        self.ticks += 1
+        self._retire()
+        return True
+
+    def run(self) -> list[RobotRun]:
+        """Every robot's run to its end, in the missions' order."""
+        while self.step():
+            pass
+        return self.runs
+
+
+def run_closed_loop(mission: Mission, sink: Sink | None = None) -> tuple[dict, ControlLoop]:
+    """Run the scenario to its end; the summary uses the plant's true CM."""
+    (run,) = DynamicBatch([mission], [sink]).run()
+    if run.error is not None:
+        raise run.error
+    return run.summary, run.loop
