@@ -1,6 +1,6 @@
 """The sweep engine on a real LocalCluster of 2 worker processes (a handful of short kinematic points):
 one row per point, a failed point as a row, resume, the figures, and a point's summary equal to the
-single command's, run as its own process."""
+single command's, run as its own process; dynamic points in batches, each equal to its single run."""
 
 import json
 import subprocess
@@ -14,10 +14,11 @@ import yaml
 from mamba_hil.cli import main
 from mamba_hil.config import CONFIG_DIR, ConfigError, ScenarioConfig
 from mamba_hil.config.loader import validate
-from mamba_hil.sweep.engine import SweepError, run_sweep
+from mamba_hil.sweep.engine import MAX_BATCH, SweepError, chunks, run_sweep
 from mamba_hil.sweep.plots import FIGURES
+from mamba_hil.sweep.points import point_mission, runner_function
 from mamba_hil.sweep.results import RESULTS_FILE
-from mamba_hil.sweep.spec import load_spec
+from mamba_hil.sweep.spec import Point, Runner, load_spec
 
 FIG7 = CONFIG_DIR / "scenarios" / "fig7.yaml"
 AXES = {
@@ -90,13 +91,32 @@ def test_a_kinematic_point_equals_the_single_command(swept, tmp_path):
     assert_equals_single_command(spec, row, point, tmp_path)
 
 
-def test_a_dynamic_point_equals_the_single_command(tmp_path):
-    axes = {"obstacles.0.center.1": [0.3], "sim.current_m_s": [[0.02, -0.01]], "seed": [3], "duration_s": [25.0]}
+def test_dynamic_points_run_as_one_batch_each_with_the_summary_of_its_single_command(tmp_path):
+    axes = {"guidance.r_m_margin": [1.5, -1.0], "obstacles.0.center.1": [0.3], "sim.current_m_s": [[0.02, -0.01], [0.0, 0.02]],
+            "seed": [3], "duration_s": [25.0]}  # -1.0: refused by the loader -> a failed row, alone
     spec = load_spec(write_spec(tmp_path, "dynamic", axes))
-    run_sweep(spec, tmp_path / "out", workers=1)
-    (row,) = pq.read_table(tmp_path / "out" / RESULTS_FILE).to_pylist()
-    assert row["status"] == "ok", row["error"]
-    assert_equals_single_command(spec, row, spec.points()[0], tmp_path)
+    run_sweep(spec, tmp_path / "out", workers=1, batch=4)
+    rows = pq.read_table(tmp_path / "out" / RESULTS_FILE).to_pylist()
+    ok = [(r, p) for r, p in zip(rows, spec.points()) if r["status"] == "ok"]
+    assert [r["batch_size"] for r, _ in ok] == [2, 2]  # the two valid points ran together
+    assert all(r["status"] == "failed" and r["batch_size"] == 1 for r in rows if r["guidance.r_m_margin"] == -1.0)
+    for row, point in ok:  # each equals the single command's function on its own
+        alone = runner_function(Runner.DYNAMIC)(point_mission(spec.base, spec.path, spec.scenario_data(point)))
+        assert json.loads(row["summary_json"]) == alone
+    assert json.loads(ok[0][0]["summary_json"]) != json.loads(ok[1][0]["summary_json"])
+    assert_equals_single_command(spec, *ok[0], tmp_path)  # and the command itself, as its own process
+
+
+@pytest.mark.parametrize(("runner", "points", "workers", "batch", "sizes"), [
+    (Runner.DYNAMIC, 1000, 2, None, [MAX_BATCH] * 10),
+    (Runner.DYNAMIC, 40, 2, None, [5] * 8),  # about four tasks per worker
+    (Runner.DYNAMIC, 10, 2, 4, [4, 4, 2]),
+    (Runner.KINEMATIC, 5, 2, 4, [1] * 5),  # only dynamic points are batched
+])
+def test_points_are_chunked_into_tasks_in_order(runner, points, workers, batch, sizes):
+    todo = [Point(i, {}, str(i)) for i in range(points)]
+    tasks = chunks(todo, runner, workers, batch)
+    assert [len(t) for t in tasks] == sizes and [p for t in tasks for p in t] == todo
 
 
 def test_resume_runs_only_the_points_missing_from_the_table(swept, tmp_path):

@@ -7,6 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from mamba_hil.arguments import integer
 from mamba_hil.commands.startup import check_writable_dir
 from mamba_vocabulary import ExitCode
 
@@ -23,6 +24,8 @@ def _positive(text: str) -> int:
 
 
 def _run_parser() -> argparse.ArgumentParser:
+    from mamba_hil.sweep.spec import MAX_POINTS
+
     p = argparse.ArgumentParser(prog="mamba-hil sweep", description=RUN_DOC)
     p.add_argument("spec", type=Path, metavar="SPEC", help="the sweep spec YAML")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="the folder for results.parquet and spec.yaml")
@@ -30,6 +33,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive, metavar="N", help="local cluster workers (default: one per core)")
     p.add_argument("--resume", action="store_true", help="keep the points already in DIR/results.parquet, run the rest")
     p.add_argument("--yes", action="store_true", help="run a spec larger than the point limit")
+    p.add_argument("--batch", type=integer(1, MAX_POINTS), metavar="N",
+                   help="dynamic points run together on one plant per task (default: about 4 tasks per worker, at most 100)")
     return p
 
 
@@ -64,7 +69,7 @@ def sweep(a: argparse.Namespace) -> int:
     spec = load_spec(a.spec, allow_huge=a.yes)  # a ConfigError is the CLI's one-line config error
     check_writable_dir(a.out, "the sweep results", "--out")
     try:
-        report = run_sweep(spec, a.out, scheduler=a.scheduler, workers=a.workers, resume=a.resume)
+        report = run_sweep(spec, a.out, scheduler=a.scheduler, workers=a.workers, resume=a.resume, batch=a.batch)
     except SweepError as exc:
         print(f"mamba-hil sweep: {exc}", file=sys.stderr)
         return ExitCode.USAGE

@@ -1,7 +1,12 @@
-"""Running a sweep on dask.distributed (:mod:`mamba_hil.sweep.cluster`); rows written as points finish."""
+"""Running a sweep on dask.distributed (:mod:`mamba_hil.sweep.cluster`); rows written as tasks finish.
+
+A task is a chunk of points (:func:`mamba_hil.sweep.points.run_points`): one point for ``kinematic`` and
+``lockstep``, a batch for ``dynamic`` (``--batch``; default: about four tasks per worker, at most
+``MAX_BATCH`` points each, so that the workers share the tail and a killed sweep loses little)."""
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -12,11 +17,13 @@ from distributed import as_completed
 from tqdm import tqdm
 
 from mamba_hil.sweep.cluster import dask_client
-from mamba_hil.sweep.points import run_point
+from mamba_hil.sweep.points import run_points
 from mamba_hil.sweep.results import ResultsTable
-from mamba_hil.sweep.spec import SweepSpec
+from mamba_hil.sweep.spec import Point, Runner, SweepSpec
 
 FLUSH_EVERY_S = 1.0  # rewrite results.parquet at most this often (and at the end)
+MAX_BATCH = 100  # dynamic points per task by default (a robot's control costs the same in any batch size)
+TASKS_PER_WORKER = 4
 SPEC_FILE = "spec.yaml"
 
 
@@ -49,8 +56,19 @@ def prepare_out(spec: SweepSpec, out: Path, resume: bool) -> ResultsTable:
     return table
 
 
+def chunks(points: list[Point], runner: Runner, workers: int, batch: int | None = None) -> list[list[Point]]:
+    """The points in tasks, in order: one each but for ``dynamic``, ``batch`` each (default: see above)."""
+    if runner is not Runner.DYNAMIC:
+        size = 1
+    elif batch is not None:
+        size = batch
+    else:
+        size = min(MAX_BATCH, max(1, math.ceil(len(points) / (TASKS_PER_WORKER * max(1, workers)))))
+    return [points[i:i + size] for i in range(0, len(points), size)]
+
+
 def run_sweep(spec: SweepSpec, out: Path, *, scheduler: str | None = None, workers: int | None = None,
-              resume: bool = False) -> SweepReport:
+              resume: bool = False, batch: int | None = None) -> SweepReport:
     start = time.perf_counter()
     table = prepare_out(spec, Path(out), resume)
     done = table.done_keys()
@@ -59,18 +77,21 @@ def run_sweep(spec: SweepSpec, out: Path, *, scheduler: str | None = None, worke
     table.flush()
     with dask_client(scheduler, workers) as client, \
             tqdm(total=len(todo), unit="point", disable=not sys.stderr.isatty()) as bar:
-        futures = {client.submit(run_point, spec.runner.value, str(spec.base), str(spec.path), spec.scenario_data(p),
-                                 key=f"point-{p.index}-{p.key}", pure=False): p for p in todo}
+        tasks = chunks(todo, spec.runner, sum(client.nthreads().values()), batch)
+        futures = {client.submit(run_points, spec.runner.value, str(spec.base), str(spec.path),
+                                 [spec.scenario_data(p) for p in task], key=f"points-{task[0].index}-{task[0].key}",
+                                 pure=False): task for task in tasks}
         last_flush = time.monotonic()
         for future in as_completed(futures):
-            point = futures.pop(future)
+            task = futures.pop(future)
             try:
-                result = future.result()
+                results = future.result()
             except Exception as exc:  # the worker died (KilledWorker) or the cluster lost it
-                result = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-            failed += result["status"] != "ok"
-            table.add(point, result)
-            bar.update()
+                results = [{"status": "failed", "error": f"{type(exc).__name__}: {exc}"}] * len(task)
+            for point, result in zip(task, results, strict=True):
+                failed += result["status"] != "ok"
+                table.add(point, result)
+            bar.update(len(task))
             bar.set_postfix(failed=failed, refresh=False)
             if time.monotonic() - last_flush >= FLUSH_EVERY_S:
                 table.flush()

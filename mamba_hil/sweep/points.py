@@ -1,5 +1,10 @@
-"""Running one sweep point: the point's scenario through the config loader, then the same function the
-single ``kinematic`` / ``dynamic`` command calls (or the lockstep field run), into one result row."""
+"""Running sweep points: each point's scenario through the config loader, then the same function the
+single ``kinematic`` / ``dynamic`` command calls (or the lockstep field run), into one result row each.
+
+``dynamic`` points of one task run as batches (:class:`mamba_hil.runners.dynamic.DynamicBatch`): the
+points whose plants differ at most in the current share one BatchPlant, each with its own control loop,
+and get the summary of their single run; a point that fails (its loader error, its control raising) is
+its own failed row. A batched point's ``wall_time_s`` is its share of its batch's wall time."""
 
 from __future__ import annotations
 
@@ -65,6 +70,13 @@ def summary_row(summary: dict) -> dict[str, Any]:
     }
 
 
+def failed_row(exc: BaseException) -> dict[str, Any]:
+    """The columns of a point that did not run: the error and where it was raised."""
+    last = traceback.extract_tb(exc.__traceback__)[-1:]
+    where = f" ({Path(last[0].filename).name}:{last[0].lineno})" if last else ""
+    return {"status": "failed", "error": f"{type(exc).__name__}: {exc}{where}"}
+
+
 def run_point(runner: str, base: str, spec_path: str, data: dict) -> dict[str, Any]:
     """One point, never raising: status ok with the summary columns, or failed with the error text."""
     start = time.perf_counter()
@@ -72,8 +84,42 @@ def run_point(runner: str, base: str, spec_path: str, data: dict) -> dict[str, A
         mission = point_mission(Path(base), Path(spec_path), data)
         row = {"status": "ok", "error": None, **summary_row(runner_function(Runner(runner))(mission))}
     except Exception as exc:  # a failed point is a row, never the end of the sweep
-        last = traceback.extract_tb(exc.__traceback__)[-1:]
-        where = f" ({Path(last[0].filename).name}:{last[0].lineno})" if last else ""
-        row = {"status": "failed", "error": f"{type(exc).__name__}: {exc}{where}"}
-    row["wall_time_s"] = time.perf_counter() - start
-    return row
+        row = failed_row(exc)
+    return {**row, "wall_time_s": time.perf_counter() - start, "batch_size": 1}
+
+
+def run_points(runner: str, base: str, spec_path: str, points: list[dict]) -> list[dict[str, Any]]:
+    """The rows of several points (one dask task) in their order, never raising; ``dynamic`` in batches."""
+    if Runner(runner) is not Runner.DYNAMIC:
+        return [run_point(runner, base, spec_path, data) for data in points]
+    from mamba_hil.runners.dynamic import batch_key
+
+    rows: list[dict[str, Any]] = [{}] * len(points)
+    batches: dict[Any, list[tuple[int, Mission]]] = {}
+    for i, data in enumerate(points):
+        start = time.perf_counter()
+        try:
+            mission = point_mission(Path(base), Path(spec_path), data)
+            batches.setdefault(batch_key(mission), []).append((i, mission))
+        except Exception as exc:  # the loader's refusal, or a plant step RK4 is not stable at
+            rows[i] = {**failed_row(exc), "wall_time_s": time.perf_counter() - start, "batch_size": 1}
+    for members in batches.values():
+        for (i, _), row in zip(members, run_batch([m for _, m in members]), strict=True):
+            rows[i] = row
+    return rows
+
+
+def run_batch(missions: list[Mission]) -> list[dict[str, Any]]:
+    """The rows of missions of one batch key, run together on one plant."""
+    from mamba_hil.runners.dynamic import DynamicBatch
+
+    start = time.perf_counter()
+    try:
+        runs = DynamicBatch(missions).run()
+    except Exception as exc:  # setting the batch up failed (no single mission's doing we could tell)
+        rows = [failed_row(exc)] * len(missions)
+    else:
+        rows = [failed_row(r.error) if r.error is not None else {"status": "ok", "error": None, **summary_row(r.summary)}
+                for r in runs]
+    share = (time.perf_counter() - start) / len(missions)
+    return [{**row, "wall_time_s": share, "batch_size": len(missions)} for row in rows]

@@ -27,7 +27,8 @@ METRICS = pa.schema([
     ("outcome", pa.string()),
     ("exit_code", pa.int64()),
     ("sim_time_s", pa.float64()),
-    ("wall_time_s", pa.float64()),
+    ("wall_time_s", pa.float64()),  # a batched point: its share of its batch's wall time
+    ("batch_size", pa.int64()),  # the points run together on one plant with this one (1: alone)
     ("summary_json", pa.string()),  # the run's whole summary, as the single command prints it with --json
 ])
 
