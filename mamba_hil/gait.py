@@ -19,4 +19,4 @@ def lateral_undulation(
 def clamp_references(phi: np.ndarray, limit: float) -> np.ndarray:
     """References inside +-limit; anything non-finite becomes 0 (straight)."""
     phi = np.asarray(phi, dtype=float)
-    return np.clip(np.where(np.isfinite(phi), phi, 0.0), -limit, limit)
+    return np.minimum(np.maximum(np.where(np.isfinite(phi), phi, 0.0), -limit), limit)  # np.clip: the same, slower

@@ -14,13 +14,14 @@ import numpy as np
 
 
 class JointMotionMonitor:
-    """Sliding-window ranges of the references sent and the angles measured, one column per joint."""
+    """Sliding-window ranges of the references sent and the angles measured, one row per joint and one
+    column per tick (references then angles in one array: one max and one min per tick cover both)."""
 
     def __init__(self, n_joints: int, window_ticks: int, min_reference_range_rad: float, min_motion_ratio: float) -> None:
         if window_ticks < 2:
             raise ValueError("the stuck-joint window must span at least two ticks")
-        self._refs = np.zeros((window_ticks, n_joints))
-        self._measured = np.zeros((window_ticks, n_joints))
+        self._n = n_joints
+        self._window = np.zeros((2 * n_joints, window_ticks))
         self._k = 0
         self.min_reference_range = min_reference_range_rad
         self.min_motion_ratio = min_motion_ratio
@@ -32,18 +33,18 @@ class JointMotionMonitor:
     def add(self, references: np.ndarray, measured: np.ndarray) -> None:
         """One tick: the references in force (sent last tick) and the angles the modules report now
         (NaN where the report is stale: a joint with a stale report in its window is not judged)."""
-        row = self._k % len(self._refs)
-        self._refs[row] = references
-        self._measured[row] = measured
+        column = self._k % self._window.shape[1]
+        self._window[: self._n, column] = references
+        self._window[self._n :, column] = measured
         self._k += 1
 
     def stuck(self) -> list[int]:
         """0-based indices of the joints that are stuck over the full window (none until it is full)."""
-        if self._k < len(self._refs):
+        if self._k < self._window.shape[1]:
             return []
-        refs, measured = self._refs, self._measured  # ranges as max - min (np.ptp's own formula, without its wrappers)
-        ref_range = refs.max(axis=0) - refs.min(axis=0)
-        moved = measured.max(axis=0) - measured.min(axis=0)  # NaN for a joint with a stale report: never stuck
+        window = self._window  # ranges as max - min (np.ptp's own formula, without its wrappers), along rows
+        span = np.maximum.reduce(window, axis=1) - np.minimum.reduce(window, axis=1)
+        ref_range, moved = span[: self._n], span[self._n :]  # moved: NaN for a joint with a stale report: never stuck
         with np.errstate(invalid="ignore"):
             stuck = (ref_range >= self.min_reference_range) & (moved < self.min_motion_ratio * ref_range)
-        return np.flatnonzero(stuck).tolist()
+        return stuck.nonzero()[0].tolist()

@@ -139,7 +139,7 @@ class DynamicBatch:
         for i in running:
             try:
                 self._references[i] = runs[i].control(now, pose_due, angles[i])
-            except Exception as exc:  # noqa: BLE001 - one robot's failure is its result, never the batch's
+            except Exception as exc:  # one robot's failure is its result, never the batch's
                 runs[i].error = exc
         self.plant.set_references(self._references)
         self.plant.step(self.substeps)
@@ -149,7 +149,7 @@ class DynamicBatch:
             if runs[i].error is None:
                 try:
                     runs[i].observe(now, pose_due, bool(finite[i]), cm[i])
-                except Exception as exc:  # noqa: BLE001
+                except Exception as exc:  # likewise
                     runs[i].error = exc
         self.ticks += 1
         self._retire()
