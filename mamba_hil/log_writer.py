@@ -13,6 +13,9 @@ the frames an in-process bus carried, written into ``can.log`` by the writer wit
 (``drivers.can_capture.FrameLog``, given to :func:`serve` by the writer's entry point
 ``mamba_hil.runners.log_process``, the application layer, which may use the drivers).
 
+On one core the writer's code runs in the run's process instead (:func:`own_process_by_default`): the
+same file, the old costs, and a kill loses what the recorder's flush interval says.
+
 What a kill loses: if the run's process dies, even by SIGKILL, the writer reads the end of the pipe,
 writes every record it was sent and completes the file, so the log loses at most the tick in
 progress. If both die at once (SIGKILL to the process group), the file holds what was last flushed, at
@@ -27,6 +30,7 @@ import enum
 import fcntl
 import logging
 import math
+import os
 import pickle
 import struct
 import subprocess
@@ -111,6 +115,43 @@ class LogFile:
         return {"counts": dict(self.recorder.counts), "view_errors": self.view_errors}
 
 
+class _Writing:
+    """What the writer does with the operations, in its own process (:func:`serve`) or in the run's."""
+
+    def __init__(self, path: str, start_epoch_ns: int, frame_log: Callable[[str, str], FrameSink] | None) -> None:
+        self.log = LogFile(path, start_epoch_ns)
+        self.frame_log = frame_log
+        self.frames: FrameSink | None = None
+        self.closed = False
+        self.figures_dir: str | None = None
+
+    def apply(self, ops: list[tuple]) -> None:
+        for op in ops:
+            if op[0] == _Op.RECORD:
+                self.log.add(*op[1:])
+            elif op[0] == _Op.CAN_FRAMES and self.frames is not None:
+                self.frames.write(op[1])
+            elif op[0] == _Op.FLUSH:
+                self.log.flush()
+            elif op[0] == _Op.CAN_LOG and self.frame_log is not None:
+                self.frames = self.frame_log(*op[1:])
+            elif op[0] == _Op.CLOSE:
+                self.closed, self.figures_dir = True, op[1]
+
+    def finish(self) -> dict[str, Any]:
+        """Complete the files; the report."""
+        report = self.log.close()
+        report["can_frames"] = None if self.frames is None else self.frames.close()
+        return report
+
+
+def _figures_report(draw_figures: Callable[[str], list[str]], figures_dir: str) -> dict[str, Any]:
+    try:
+        return {"figures": draw_figures(figures_dir)}
+    except Exception as exc:  # noqa: BLE001 - told to the run's process, which logs it
+        return {"figures_error": f"{type(exc).__name__}: {exc}"}
+
+
 def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
           frame_log: Callable[[str, str], FrameSink] | None = None,
           draw_figures: Callable[[str], list[str]] | None = None) -> None:
@@ -118,39 +159,20 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
     complete the file and send the report to ``reply``. ``frame_log(path, channel)`` opens the CAN
     capture's file when the run hands its frames over; ``draw_figures(run_dir)`` draws the run's figures
     from the completed file when CLOSE asks for them, and a second report says how that went."""
-    log = LogFile(path, start_epoch_ns)
-    frames: FrameSink | None = None
-    figures_dir: str | None = None
+    writing = _Writing(path, start_epoch_ns, frame_log)
     try:
-        while True:
+        while not writing.closed:
             header = source.read(_LENGTH.size)
             if len(header) < _LENGTH.size:
                 break  # the run's process ended without CLOSE (it died): keep what it sent
             payload = source.read(_LENGTH.unpack(header)[0])
             if len(payload) < _LENGTH.unpack(header)[0]:
                 break  # cut off mid-batch: the batch is lost, the file is still completed
-            ops = pickle.loads(payload)  # noqa: S301 - our own pipe from the process that started us
-            for op in ops:
-                if op[0] == _Op.RECORD:
-                    log.add(*op[1:])
-                elif op[0] == _Op.CAN_FRAMES and frames is not None:
-                    frames.write(op[1])
-                elif op[0] == _Op.FLUSH:
-                    log.flush()
-                elif op[0] == _Op.CAN_LOG and frame_log is not None:
-                    frames = frame_log(*op[1:])
-            if ops and ops[-1][0] == _Op.CLOSE:
-                figures_dir = ops[-1][1]
-                break
+            writing.apply(pickle.loads(payload))  # noqa: S301 - our own pipe from the process that started us
     finally:
-        report = log.close()
-        report["can_frames"] = None if frames is None else frames.close()
-        _report(reply, report)
-    if figures_dir is not None and draw_figures is not None:
-        try:
-            _report(reply, {"figures": draw_figures(figures_dir)})
-        except Exception as exc:  # noqa: BLE001 - told to the run's process, which logs it
-            _report(reply, {"figures_error": f"{type(exc).__name__}: {exc}"})
+        _report(reply, writing.finish())
+    if writing.figures_dir is not None and draw_figures is not None:
+        _report(reply, _figures_report(draw_figures, writing.figures_dir))
 
 
 def _report(reply: BinaryIO, report: dict[str, Any]) -> None:
@@ -161,16 +183,27 @@ def _report(reply: BinaryIO, report: dict[str, Any]) -> None:
         pass  # nobody to tell: the run's process is gone
 
 
+def own_process_by_default() -> bool:
+    """Whether the log writer gets a process of its own: with two cores or more. On one core (a small
+    board, tools/vcan-run's user-mode Linux guest) a second process would only take turns with the
+    control loop, at the cost of a process switch a tick, so the log is written in the run's process."""
+    return len(os.sched_getaffinity(0)) >= 2
+
+
 class LogWriter(CheckedChannels):
-    """A run's ``run.mcap`` written by ``python -m mamba_hil.log_writer`` (see the module's docstring).
+    """A run's ``run.mcap`` written by ``python -m WRITER_MODULE`` (see the module's docstring), or, with
+    ``own_process`` false (the default on one core), by this process with the same code.
 
     ``counts`` holds the messages per channel: the run's own channels as sent, and after :meth:`close`
     every channel the file holds (the Foxglove view's too). ``view_errors`` counts the view's failures.
     A writer that died is reported once in the service log; the run goes on without a log rather than
-    stop (``failed``).
+    stop (``failed``). ``frame_log`` and ``draw_figures`` serve the in-process mode as they serve the
+    writer's process (:mod:`mamba_hil.runners.log_process` gives both).
     """
 
-    def __init__(self, path: Path | str, start_epoch_ns: int, flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
+    def __init__(self, path: Path | str, start_epoch_ns: int, flush_interval_s: float = FLUSH_INTERVAL_S, *,
+                 own_process: bool | None = None, frame_log: Callable[[str, str], FrameSink] | None = None,
+                 draw_figures: Callable[[str], list[str]] | None = None) -> None:
         super().__init__()
         self.path = Path(path)
         self.start_epoch_ns = start_epoch_ns
@@ -182,6 +215,12 @@ class LogWriter(CheckedChannels):
         self._flush_interval_s = flush_interval_s
         self._last_flush = -math.inf
         self._ops: list[tuple] = []
+        self._draw_figures = draw_figures
+        self.own_process = own_process_by_default() if own_process is None else own_process
+        self._local: _Writing | None = None
+        if not self.own_process:
+            self._local = _Writing(str(self.path), start_epoch_ns, frame_log)
+            return
         self._process = subprocess.Popen(
             [sys.executable, "-m", WRITER_MODULE, str(self.path), str(start_epoch_ns)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
@@ -227,11 +266,14 @@ class LogWriter(CheckedChannels):
             self._closed = True
             self._ops.append((_Op.CLOSE, None if figures_dir is None else str(figures_dir)))
             self._send()
-            try:
-                self._pipe.close()
-            except OSError:
-                pass
-            report = self._read_report()
+            if self._local is not None:
+                report: dict[str, Any] | None = self._local.finish()
+            else:
+                try:
+                    self._pipe.close()
+                except OSError:
+                    pass
+                report = self._read_report()
             if report is not None:
                 self.counts, self.view_errors = report["counts"], report["view_errors"]
                 self.can_frames = report["can_frames"]
@@ -244,7 +286,12 @@ class LogWriter(CheckedChannels):
         if not self._figures_pending:
             return None
         self._figures_pending = False
-        report = self._read_report()
+        if self._local is not None:
+            if self._draw_figures is None or self._local.figures_dir is None:
+                return None
+            report: dict[str, Any] | None = _figures_report(self._draw_figures, self._local.figures_dir)
+        else:
+            report = self._read_report()
         self._end()
         if report is None:
             return None
@@ -261,6 +308,8 @@ class LogWriter(CheckedChannels):
             return None
 
     def _end(self) -> None:
+        if self._local is not None:
+            return
         self._reply.close()
         try:
             self._process.wait(timeout=CLOSE_TIMEOUT_S)
@@ -277,6 +326,9 @@ class LogWriter(CheckedChannels):
     def _send(self) -> None:
         ops, self._ops = self._ops, []
         if not ops or self.failed:
+            return
+        if self._local is not None:
+            self._local.apply(ops)
             return
         payload = pickle.dumps(ops, protocol=pickle.HIGHEST_PROTOCOL)
         try:

@@ -19,6 +19,7 @@ import yaml
 
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
+from mamba_hil.log_writer import own_process_by_default
 from mamba_vocabulary import ExitCode
 from run_support import ctl, free_port, rearm_then_exit, wait_for_state, wait_until_complete
 
@@ -109,8 +110,9 @@ def test_sigkill_leaves_a_readable_log(short_scenario, tmp_path):
     killed_at = time.monotonic()
     proc.kill()
     proc.communicate(timeout=30)
-    log = wait_until_complete(run_dir)
-    assert log.complete  # the daemon's log writer outlives it and completes the file
+    own = own_process_by_default()  # a log writer of its own outlives the daemon and completes the file
+    log = wait_until_complete(run_dir) if own else runlog.load(run_dir)
+    assert log.complete == own
     poses = log.column("/pose", "t")
     refs_t = log.column("/joint_refs", "t")
     # at most the last second is lost: the log runs to within ~1 s of the kill (the daemon's clock)

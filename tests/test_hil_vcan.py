@@ -22,6 +22,7 @@ import yaml
 
 from drivers.joint_protocol import DBC_PATH
 from mamba_hil import runlog
+from mamba_hil.log_writer import own_process_by_default
 from mamba_hil.config import CONFIG_DIR, load_mission, load_robot
 
 import hil_support
@@ -190,8 +191,11 @@ def test_killing_the_daemon_leaves_the_robot_straight_and_a_new_daemon_takes_ove
     assert all(f["WatchdogFallback"] and f["ReferenceTimeout"] for f in last.values())
     straight = [abs(f["Angle"]) for f in last.values()]
     assert max(straight) < math.radians(3.0), np.degrees(straight)  # then: zero (the robot file)
-    killed_log = wait_until_complete(first)  # the killed daemon's log writer completes its file
-    assert "running" in [m["state"] for m in killed_log.channel("/state")] and killed_log.complete
+    # A log writer of its own completes the killed daemon's file; on one core (this guest) the daemon wrote
+    # it itself: readable up to its last flush.
+    own = own_process_by_default()
+    killed_log = wait_until_complete(first) if own else runlog.load(first)
+    assert "running" in [m["state"] for m in killed_log.channel("/state")] and killed_log.complete == own
     assert restarted.returncode == 0
     summary = json.loads((second / "summary.json").read_text())
     assert summary["final_state"] == "stopped" and summary["stop_reason"] == "stop by SIGTERM"

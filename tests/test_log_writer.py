@@ -12,11 +12,13 @@ import sys
 import textwrap
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from mamba_hil import log_channels as ch
 from mamba_hil import plots, runlog
 from mamba_hil.log_writer import LogFile, LogWriter
+from mamba_hil.runners import log_process
 from mamba_hil.recording import CheckedChannels, encode_json
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 from test_recording import MISSION_MESSAGE, sample_messages
@@ -54,9 +56,10 @@ class _InProcess(CheckedChannels):
         self.file.add(channel, data, t, derive)
 
 
-def test_the_writer_process_writes_the_file_in_process_recording_writes(tmp_path):
+@pytest.mark.parametrize("own_process", [True, False], ids=["writer process", "one core: in the run's process"])
+def test_the_writer_process_writes_the_file_in_process_recording_writes(tmp_path, own_process):
     reference = _InProcess(tmp_path / "reference.mcap")
-    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS, own_process=own_process)
     accepted = []
     for k, (channel, message, t) in enumerate(run_messages()):
         accepted.append((reference.write(channel, message, t), writer.write(channel, message, t)))
@@ -123,8 +126,10 @@ def test_records_are_encoded_as_the_recorder_encodes_them(tmp_path):
     assert [data for topic, _, data in records(tmp_path / "run.mcap") if topic == ch.CONTROL] == [encode_json(message)]
 
 
-def test_the_writer_draws_the_figures_from_the_completed_file(tmp_path):
-    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS)
+@pytest.mark.parametrize("own_process", [True, False], ids=["writer process", "one core: in the run's process"])
+def test_the_writer_draws_the_figures_from_the_completed_file(tmp_path, own_process):
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS, own_process=own_process,
+                       draw_figures=log_process.draw_figures)
     for channel, message, t in run_messages()[:-1]:
         writer.write(channel, message, t)
     writer.close(figures_dir=tmp_path)
@@ -142,3 +147,27 @@ def test_figures_that_cannot_be_drawn_are_reported_not_raised(tmp_path, caplog):
     writer.close(figures_dir=blocked)
     assert writer.wait_for_figures() is None and not writer.failed
     assert "figures could not be drawn" in caplog.text
+
+
+ONE_CORE = textwrap.dedent(
+    """
+    import os, sys
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # as on a one-core board
+    from mamba_hil.log_writer import LogWriter
+    writer = LogWriter(sys.argv[1], 0)
+    print(writer.own_process)
+    writer.close()
+    """
+)
+
+
+def test_on_one_core_the_log_is_written_in_the_runs_process(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", ONE_CORE, str(tmp_path / "run.mcap")], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[0] == "False"
+    assert runlog.load(tmp_path / "run.mcap").complete
+    if len(os.sched_getaffinity(0)) >= 2:
+        writer = LogWriter(tmp_path / "other.mcap", 0)
+        writer.close()
+        assert writer.own_process

@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.log_writer import WRITER_MODULE
+from mamba_hil.log_writer import WRITER_MODULE, own_process_by_default
 from run_support import cli, free_port, wait_for_state, wait_until_complete
 
 REPO = Path(__file__).resolve().parents[1]
@@ -127,6 +127,8 @@ def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(sh
     signal, on the log's clock (Unix time: the MCAP's log_time); the time the scheduler kept the control
     loop (and the writer, whose flush it is in the second case) off the CPU after the next hand-over was due is
     allowed on top."""
+    if killed == "daemon" and not own_process_by_default():
+        pytest.skip("one core: the daemon writes its log itself, so killing it is the process-group case")
     mission = load_mission(short_scenario)
     tick_s = 1.0 / mission.scenario.control.rate_hz
     claimed_s = tick_s if killed == "daemon" else CLAIMED_LOSS_S
@@ -135,13 +137,13 @@ def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(sh
                "--qtm-port", str(free_port()), start_new_session=True)
     try:
         run_dir = wait_for_state(tmp_path, "running", proc)
-        writer = log_writer_pid(proc.pid)
+        writer = log_writer_pid(proc.pid) if own_process_by_default() else None
         mcap = run_dir / runlog.LOG_NAME
         size, grew = mcap.stat().st_size, time.time()
         waits: list[tuple[float, float]] = []  # (time, run-queue wait so far of the loop and the writer)
 
         def waited() -> float:
-            return run_queue_wait_s(proc.pid) + (run_queue_wait_s(writer) if killed != "daemon" else 0.0)
+            return run_queue_wait_s(proc.pid) + (run_queue_wait_s(writer) if writer and killed != "daemon" else 0.0)
 
         end = time.time() + WATCH_S
         while (now := time.time()) < end and now - grew < CLAIMED_LOSS_S + 0.1:

@@ -25,6 +25,13 @@ def _prepare_figures() -> None:
     plots.prepare()
 
 
+def draw_figures(run_dir: str) -> list[str]:
+    """The run's figures, drawn from its completed log into its folder."""
+    from mamba_hil import plots, runlog  # matplotlib: only where figures are drawn
+
+    return [str(p) for p in plots.save_figures(runlog.load(run_dir, plots.CHANNELS), run_dir)]
+
+
 def main(argv: list[str]) -> int:
     path, start_epoch_ns = argv
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -32,13 +39,12 @@ def main(argv: list[str]) -> int:
     preparing = threading.Thread(target=_prepare_figures, name="prepare-figures", daemon=True)
     preparing.start()
 
-    def draw_figures(run_dir: str) -> list[str]:
+    def prepared_then_drawn(run_dir: str) -> list[str]:
         preparing.join()
-        from mamba_hil import plots, runlog
+        return draw_figures(run_dir)
 
-        return [str(p) for p in plots.save_figures(runlog.load(run_dir, plots.CHANNELS), run_dir)]
-
-    serve(path, int(start_epoch_ns), sys.stdin.buffer, sys.stdout.buffer, frame_log=FrameLog, draw_figures=draw_figures)
+    serve(path, int(start_epoch_ns), sys.stdin.buffer, sys.stdout.buffer, frame_log=FrameLog,
+          draw_figures=prepared_then_drawn)
     return 0
 
 

@@ -14,10 +14,12 @@ from typing import Protocol
 import numpy as np
 
 from mamba_hil import log_channels as ch
-from mamba_hil import run_folder, runlog
+from mamba_hil import run_folder
 from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
+from drivers.can_capture import FrameLog
 from mamba_hil.log_writer import LogWriter
+from mamba_hil.runners import log_process
 from mamba_hil.run_outputs import Observer, RunOutputs
 from mamba_vocabulary import FaultKind
 from mamba_vocabulary.samples import PoseSample
@@ -84,7 +86,8 @@ class DaemonCore:
         self.time_base = time_base
         self.clock = time_base.clock  # the run's control time, s from its start
         self.telemetry = telemetry
-        self.recorder = LogWriter(self.run_dir / "run.mcap", start_epoch_ns=time_base.start_epoch_ns)
+        self.recorder = LogWriter(self.run_dir / "run.mcap", start_epoch_ns=time_base.start_epoch_ns,
+                                  frame_log=FrameLog, draw_figures=log_process.draw_figures)  # (these two: on one core)
         self.outputs = RunOutputs(self.recorder, observers)  # the recorder, the service log, the live view
         self.outputs.write(ch.MISSION, ch.mission_message(mission), self.clock())
         # can.log on the MCAP's clock (Unix time, the run's start + t): an in-process bus hands its frames to
@@ -214,9 +217,7 @@ class DaemonCore:
         summary["outcome"] = judge(summary, self.loop.stop, self.loop.started).as_dict()
         run_folder.write_summary(self.run_dir, summary)
         if self.recorder.wait_for_figures() is None and self.recorder.failed:  # no writer: draw them here
-            from mamba_hil import plots  # matplotlib, only then: the daemon's process does without it
-
-            plots.save_figures(runlog.load(self.run_dir, plots.CHANNELS), self.run_dir)
+            log_process.draw_figures(str(self.run_dir))
         return summary
 
 
