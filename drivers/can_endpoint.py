@@ -9,6 +9,7 @@ without blocking, reads every waiting frame without blocking, decodes it with th
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass
 
 import can
@@ -19,6 +20,20 @@ from drivers.joint_spec import CanChannel
 
 class CanBusError(RuntimeError):
     """The CAN interface could not be opened, or the configured nodes do not fit the protocol."""
+
+
+class CanInterfaceMissing(CanBusError):
+    """The channel does not exist on this machine (no such interface, or no SocketCAN in its kernel)."""
+
+    def __init__(self, channel: CanChannel, reason: str) -> None:
+        super().__init__(f"cannot open CAN bus {channel.interface}:{channel.channel}: {reason}")
+        self.channel = channel
+        self.reason = reason
+
+
+# How opening a bus says its interface is not there: ENODEV (socketcan: no such network interface),
+# ENXIO / ENOENT (a device node that does not exist), EAFNOSUPPORT (a kernel without SocketCAN).
+_MISSING_ERRNOS = frozenset({errno.ENODEV, errno.ENXIO, errno.ENOENT, errno.EAFNOSUPPORT})
 
 
 @dataclass
@@ -32,11 +47,15 @@ class EndpointStats:
 
 
 def open_bus(channel: CanChannel) -> can.BusABC:
-    """A python-can bus for the channel; CanBusError (one line) if it cannot be opened."""
+    """A python-can bus for the channel; CanInterfaceMissing if it does not exist, else CanBusError (one line)."""
     kwargs = {"bitrate": channel.bitrate} if channel.interface != "socketcan" else {}
     try:
         return can.Bus(interface=channel.interface, channel=channel.channel, **kwargs)
-    except (can.CanError, OSError, ValueError) as exc:
+    except OSError as exc:
+        if exc.errno in _MISSING_ERRNOS:
+            raise CanInterfaceMissing(channel, exc.strerror or str(exc)) from None
+        raise CanBusError(f"cannot open CAN bus {channel.interface}:{channel.channel}: {exc}") from None
+    except (can.CanError, ValueError) as exc:
         raise CanBusError(f"cannot open CAN bus {channel.interface}:{channel.channel}: {exc}") from None
 
 

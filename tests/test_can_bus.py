@@ -257,9 +257,37 @@ def test_both_ends_from_a_virtual_lab_spec_meet_in_process():
         modules.close()
 
 
-def test_an_interface_that_cannot_open_is_one_clear_error():
-    from drivers.can_endpoint import CanBusError
+def _open_missing_channel() -> "CanInterfaceMissing":
+    from drivers.can_endpoint import CanInterfaceMissing
     from drivers.joint_spec import CanChannel
 
-    with pytest.raises(CanBusError, match="cannot open CAN bus socketcan:nosuchcan0"):
+    with pytest.raises(CanInterfaceMissing, match="^cannot open CAN bus socketcan:nosuchcan0: ") as info:
         JointBus(SPEC, CanChannel("socketcan", "nosuchcan0"))
+    assert info.value.channel == CanChannel("socketcan", "nosuchcan0")
+    return info.value
+
+
+def test_a_channel_that_is_not_there_is_a_missing_interface():
+    # a kernel without SocketCAN (this host) or, with it, no such interface (the vcan test below)
+    assert _open_missing_channel().reason in ("Address family not supported by protocol", "No such device")
+
+
+@pytest.mark.vcan
+def test_a_channel_that_does_not_exist_is_a_missing_interface():
+    assert _open_missing_channel().reason == "No such device"
+
+
+def test_other_bus_errors_are_the_drivers_line_not_a_missing_interface():
+    from dataclasses import replace
+
+    from drivers.can_endpoint import CanBusError, CanInterfaceMissing
+    from drivers.joint_spec import CanChannel
+    from mamba_hil.commands.startup import can_unavailable
+
+    unknown_node = replace(SPEC, modules=(replace(SPEC.modules[0], node_id=63),))
+    with pytest.raises(CanBusError) as info:
+        JointBus(unknown_node, CanChannel("virtual", "test_can_bus_unknown_node"))
+    assert not isinstance(info.value, CanInterfaceMissing)
+    assert str(can_unavailable(info.value)) == str(info.value)  # words alone never make it "missing"
+    refused = CanBusError("cannot open CAN bus socketcan:can0: [Errno 1] Operation not permitted")
+    assert str(can_unavailable(refused)) == str(refused)

@@ -43,6 +43,14 @@ def test_a_missing_can_interface_is_named_with_what_to_do(command, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.vcan
+def test_a_missing_can_interface_is_named_where_socketcan_exists(tmp_path):
+    line = _refused("run", "--config", str(SCENARIO), "--can-channel", "mamba-none0", "--qtm-port",
+                    str(free_port()), "--runs-dir", str(tmp_path))
+    assert line.startswith("mamba-hil run: CAN interface mamba-none0 (socketcan) cannot be opened (No such device)")
+    assert not any(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("command", ["run", "sim"])
 def test_an_unresolvable_qtm_host_is_named(command, tmp_path):
     line = _refused(command, "--config", str(SCENARIO), "--qtm-host", "qtm.invalid",

@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
                              else run_daemon(mission, args.runs_dir, persist=args.persist, options=options,
                                              live_view=view))
     except CanBusError as exc:
-        raise can_unavailable(lab.can.channel, lab.can.interface, exc) from None
+        raise can_unavailable(exc) from None
     except ZenohLinkError as exc:
         raise port_unavailable("zenoh", ", ".join(lab.zenoh.listen), exc, "port in zenoh.listen") from None
     finally:

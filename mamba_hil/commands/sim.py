@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         stats = asyncio.run(_serve(mission, args.duration_s, view))
     except CanBusError as exc:
-        raise can_unavailable(lab.can.channel, lab.can.interface, exc) from None
+        raise can_unavailable(exc) from None
     finally:
         if view is not None:
             view.close()

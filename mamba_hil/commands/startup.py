@@ -11,9 +11,10 @@ import errno
 import socket
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-
-CAN_OPEN_FAILED = "cannot open CAN bus"  # how drivers.can_endpoint.open_bus words its error
+if TYPE_CHECKING:
+    from drivers.can_endpoint import CanBusError
 
 
 class StartupError(Exception):
@@ -40,14 +41,15 @@ def check_resolvable(host: str, what: str, option: str) -> None:
         raise StartupError(f"{what} {host!r} cannot be resolved ({reason}): check {option}") from None
 
 
-def can_unavailable(channel: str, interface: str, exc: Exception) -> StartupError:
-    """The line for drivers.can_endpoint.CanBusError: a missing interface, or what the driver says."""
-    text = str(exc)
-    if not text.startswith(CAN_OPEN_FAILED):
-        return StartupError(text)
-    reason = text.rpartition(": ")[2]
+def can_unavailable(exc: CanBusError) -> StartupError:
+    """The line for a CAN bus that cannot start: what to do about a missing interface, else the driver's line."""
+    from drivers.can_endpoint import CanInterfaceMissing  # python-can: only for the commands that open a bus
+
+    if not isinstance(exc, CanInterfaceMissing):
+        return StartupError(str(exc))
+    channel, interface = exc.channel.channel, exc.channel.interface
     return StartupError(
-        f"CAN interface {channel} ({interface}) cannot be opened ({reason}): bring it up "
+        f"CAN interface {channel} ({interface}) cannot be opened ({exc.reason}): bring it up "
         f"(a virtual one: sudo ip link add dev {channel} type vcan && sudo ip link set up {channel}), "
         "choose another with --can-channel, or run the simulated robot in-process with run --with-sim")
 
