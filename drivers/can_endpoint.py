@@ -10,6 +10,9 @@ without blocking, reads every waiting frame without blocking, decodes it with th
 from __future__ import annotations
 
 import errno
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import can
@@ -46,11 +49,28 @@ class EndpointStats:
     malformed: int = 0  # known IDs with a bad length, frame type or value
 
 
+@contextmanager
+def _errors_raised_not_logged() -> Iterator[None]:
+    """python-can's socketcan logs the error it then raises (e.g. "Could not access SocketCAN
+    device"); open_bus raises it as one line, so the log would say it a second time."""
+    logger = logging.getLogger("can.interfaces.socketcan.socketcan")
+    logger.addFilter(_below_error)
+    try:
+        yield
+    finally:
+        logger.removeFilter(_below_error)
+
+
+def _below_error(record: logging.LogRecord) -> bool:
+    return record.levelno < logging.ERROR
+
+
 def open_bus(channel: CanChannel) -> can.BusABC:
     """A python-can bus for the channel; CanInterfaceMissing if it does not exist, else CanBusError (one line)."""
     kwargs = {"bitrate": channel.bitrate} if channel.interface != "socketcan" else {}
     try:
-        return can.Bus(interface=channel.interface, channel=channel.channel, **kwargs)
+        with _errors_raised_not_logged():
+            return can.Bus(interface=channel.interface, channel=channel.channel, **kwargs)
     except OSError as exc:
         if exc.errno in _MISSING_ERRNOS:
             raise CanInterfaceMissing(channel, exc.strerror or str(exc)) from None
