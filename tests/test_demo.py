@@ -113,6 +113,21 @@ def test_lockstep_runs_are_deterministic(tmp_path):
         assert len(a) > 100 and a == b, channel
 
 
+def test_lockstep_runs_side_by_side_leave_the_qtm_discovery_port_alone(tmp_path, caplog):
+    """Each lockstep run's emulator is private (a free loopback port): none binds the discovery port, so
+    parallel runs (sweeps, campaigns, pytest-xdist workers) do not race for it."""
+    mission = short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 2.0)
+    assert mission.scenario.sim.mocap.server.discovery_port is not None  # the scenario asks for discovery
+
+    async def both():
+        return await asyncio.gather(*(field_run(mission, tmp_path / str(k)) for k in range(2)))
+
+    with caplog.at_level("WARNING", logger="sim_plant.qtm_server"):
+        results = asyncio.run(both())
+    assert all(r.summary["poses"] > 0 for r in results)
+    assert not [r.message for r in caplog.records if "discovery" in r.message]
+
+
 T_FAULT = 12.0
 
 

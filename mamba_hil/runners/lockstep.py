@@ -152,7 +152,10 @@ async def field_run(
     sim_bus = can.Bus(interface="inprocess", channel=channel)
     daemon_bus = can.Bus(interface="inprocess", channel=channel)
     modules = EmulatedModules(mission.robot, plant, bus=sim_bus)
-    server = QtmServer(qtm_spec, s.sim.mocap, seed=s.seed)
+    # This run's own emulator, on a free loopback port: nobody is to discover it, and runs side by side
+    # (sweeps, fault campaigns, the test suite's workers) would each try to bind the discovery port.
+    private = s.sim.mocap.model_copy(update={"server": s.sim.mocap.server.model_copy(update={"discovery_port": None})})
+    server = QtmServer(qtm_spec, private, seed=s.seed)
     received = {"n": 0}
     clock = LockstepClock(mission, plant, server, modules, lambda: received["n"], realtime=realtime,
                           pose_fault=pose_fault, mocap_delay=mocap_delay)
