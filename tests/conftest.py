@@ -9,6 +9,7 @@ none ran, so a broken vcan setup cannot pass as green.
 
 from __future__ import annotations
 
+import os
 import socket
 from functools import lru_cache
 from pathlib import Path
@@ -42,6 +43,16 @@ def vcan_usable(channel: str) -> bool:
 def vcan_channels(item: pytest.Item) -> tuple[str, ...]:
     marker = item.get_closest_marker("vcan")
     return tuple(marker.args) if marker is not None and marker.args else DEFAULT_VCAN_CHANNELS
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
+    """``-n auto`` (pyproject.toml): a worker per core this process may use; none (the tests run in
+    this process) on one core, e.g. in tools/vcan-run's user-mode Linux guest. The environment
+    variable PYTEST_XDIST_AUTO_NUM_WORKERS, if set, decides instead (xdist's own rule)."""
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return None
+    cores = len(os.sched_getaffinity(0))
+    return cores if cores > 1 else 0
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -9,9 +9,16 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from mamba_hil import runlog
 
 STARTUP_TIMEOUT_S = 120.0
+# The daemon and the simulator listen on fixed ports unless a test moves them (zenoh on
+# tcp/127.0.0.1:7447, so that ctl finds the daemon; the QTM emulator on 22223): the test files that
+# start them as processes share one pytest-xdist worker (pyproject.toml: --dist loadgroup), so that
+# no two of their tests run at once.
+DAEMON_PROCESSES = pytest.mark.xdist_group("daemon-processes")
 
 
 def cli(*args: str, **kwargs) -> subprocess.Popen:

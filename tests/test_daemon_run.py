@@ -20,7 +20,10 @@ import yaml
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_vocabulary import ExitCode
-from run_support import ctl, free_port, rearm_then_exit, wait_for_state, wait_until_complete
+from run_support import DAEMON_PROCESSES, ctl, free_port, rearm_then_exit, wait_for_state, wait_until_complete
+
+pytestmark = DAEMON_PROCESSES
+
 
 @pytest.fixture
 def short_scenario(tmp_path):

@@ -10,7 +10,7 @@ import time
 
 import pytest
 from foxglove_ws_client import Stream, collect, connect_when_up
-from run_support import cli, free_port
+from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
 from mamba_hil import log_channels as ch
@@ -18,6 +18,8 @@ from mamba_hil.config import CONFIG_DIR
 from mamba_hil.foxglove_view import HEAD_POSE, LOG, SCENE, TF
 from mamba_hil.live_view import LOOPBACK, EndpointError, parse_endpoint
 from mamba_vocabulary import ExitCode
+
+pytestmark = DAEMON_PROCESSES
 
 # what every run streams (faults only when there are some; the true CM only from a simulator)
 RUN_TOPICS = {ch.MISSION, ch.STATE, ch.POSE, ch.CM, ch.GUIDANCE, ch.CONTROL, ch.JOINT_REFS, ch.MODULE_STATUS,

@@ -16,9 +16,11 @@ from drivers.qtm_mocap import QtmDriverSpec
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR
 from mamba_hil.config.scenario import MocapSim, QtmServerSim
-from run_support import free_port
+from run_support import DAEMON_PROCESSES, free_port
 from sim_plant.qtm_server import QtmServer
 from test_qtm_server import spec
+
+pytestmark = DAEMON_PROCESSES
 
 GUIDANCE_FIGURES = ("r_s_violated", "min_clearance_m", "mode_switches", "final_cross_track_m", "max_abs_phi0_deg",
                     "final_state", "stop_reason", "poses")

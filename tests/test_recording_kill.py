@@ -22,7 +22,9 @@ from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.log_writer import WRITER_MODULE
-from run_support import cli, free_port, wait_for_state, wait_until_complete
+from run_support import DAEMON_PROCESSES, cli, free_port, wait_for_state, wait_until_complete
+
+pytestmark = DAEMON_PROCESSES
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -10,11 +10,13 @@ import socket
 import threading
 
 import pytest
-from run_support import cli, free_port
+from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
 from mamba_hil.service_log import RepeatBackoff
 from mamba_vocabulary import ExitCode
+
+pytestmark = DAEMON_PROCESSES
 
 
 def test_a_message_repeated_every_second_is_let_through_ever_more_rarely():

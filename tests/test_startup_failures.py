@@ -20,7 +20,9 @@ import yaml
 
 from mamba_hil.config import CONFIG_DIR
 from mamba_vocabulary import ExitCode
-from run_support import cli, free_port, wait_for_state
+from run_support import DAEMON_PROCESSES, cli, free_port, wait_for_state
+
+pytestmark = DAEMON_PROCESSES
 
 SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"
 

@@ -25,8 +25,10 @@ from mamba_vocabulary.samples import PoseSample
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR
 from mamba_vocabulary import ExitCode
-from run_support import cli, stop, wait_for_state
+from run_support import DAEMON_PROCESSES, cli, stop, wait_for_state
 from test_zenoh_support import REPO, WAIT_S, Inbox, endpoint, free_port, pose_fields, wait_for
+
+pytestmark = DAEMON_PROCESSES
 
 SUPPORT = Path(__file__).with_name("test_zenoh_support.py")
 SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"

@@ -9,13 +9,15 @@ import threading
 import time
 
 import pytest
-from run_support import cli, free_port
+from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
 from drivers.zenoh_link import ZenohLink
 from drivers.zenoh_settings import SessionSpec
 from mamba_hil.telemetry import TOPICS
 from mamba_vocabulary import ExitCode
+
+pytestmark = DAEMON_PROCESSES
 
 
 @pytest.mark.timeout(300)
