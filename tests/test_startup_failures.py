@@ -20,7 +20,9 @@ import yaml
 
 from mamba_hil.config import CONFIG_DIR
 from mamba_vocabulary import ExitCode
-from run_support import cli, free_port, wait_for_state
+from run_support import DAEMON_PROCESSES, cli, free_port, wait_for_state
+
+pytestmark = DAEMON_PROCESSES
 
 SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"
 
@@ -40,6 +42,14 @@ def test_a_missing_can_interface_is_named_with_what_to_do(command, tmp_path):
                     str(free_port()), *(["--runs-dir", str(tmp_path)] if command == "run" else []))
     assert line.startswith(f"mamba-hil {command}: CAN interface mamba-none0 (socketcan) cannot be opened")
     assert "ip link add dev mamba-none0 type vcan" in line and "--can-channel" in line
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.vcan
+def test_a_missing_can_interface_is_named_where_socketcan_exists(tmp_path):
+    line = _refused("run", "--config", str(SCENARIO), "--can-channel", "mamba-none0", "--qtm-port",
+                    str(free_port()), "--runs-dir", str(tmp_path))
+    assert line.startswith("mamba-hil run: CAN interface mamba-none0 (socketcan) cannot be opened (No such device)")
     assert not any(tmp_path.iterdir())
 
 
