@@ -9,6 +9,10 @@ without blocking, reads every waiting frame without blocking, decodes it with th
 
 from __future__ import annotations
 
+import errno
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import can
@@ -21,6 +25,20 @@ class CanBusError(RuntimeError):
     """The CAN interface could not be opened, or the configured nodes do not fit the protocol."""
 
 
+class CanInterfaceMissing(CanBusError):
+    """The channel does not exist on this machine (no such interface, or no SocketCAN in its kernel)."""
+
+    def __init__(self, channel: CanChannel, reason: str) -> None:
+        super().__init__(f"cannot open CAN bus {channel.interface}:{channel.channel}: {reason}")
+        self.channel = channel
+        self.reason = reason
+
+
+# How opening a bus says its interface is not there: ENODEV (socketcan: no such network interface),
+# ENXIO / ENOENT (a device node that does not exist), EAFNOSUPPORT (a kernel without SocketCAN).
+_MISSING_ERRNOS = frozenset({errno.ENODEV, errno.ENXIO, errno.ENOENT, errno.EAFNOSUPPORT})
+
+
 @dataclass
 class EndpointStats:
     tx: int = 0
@@ -31,12 +49,33 @@ class EndpointStats:
     malformed: int = 0  # known IDs with a bad length, frame type or value
 
 
+@contextmanager
+def _errors_raised_not_logged() -> Iterator[None]:
+    """python-can's socketcan logs the error it then raises (e.g. "Could not access SocketCAN
+    device"); open_bus raises it as one line, so the log would say it a second time."""
+    logger = logging.getLogger("can.interfaces.socketcan.socketcan")
+    logger.addFilter(_below_error)
+    try:
+        yield
+    finally:
+        logger.removeFilter(_below_error)
+
+
+def _below_error(record: logging.LogRecord) -> bool:
+    return record.levelno < logging.ERROR
+
+
 def open_bus(channel: CanChannel) -> can.BusABC:
-    """A python-can bus for the channel; CanBusError (one line) if it cannot be opened."""
+    """A python-can bus for the channel; CanInterfaceMissing if it does not exist, else CanBusError (one line)."""
     kwargs = {"bitrate": channel.bitrate} if channel.interface != "socketcan" else {}
     try:
-        return can.Bus(interface=channel.interface, channel=channel.channel, **kwargs)
-    except (can.CanError, OSError, ValueError) as exc:
+        with _errors_raised_not_logged():
+            return can.Bus(interface=channel.interface, channel=channel.channel, **kwargs)
+    except OSError as exc:
+        if exc.errno in _MISSING_ERRNOS:
+            raise CanInterfaceMissing(channel, exc.strerror or str(exc)) from None
+        raise CanBusError(f"cannot open CAN bus {channel.interface}:{channel.channel}: {exc}") from None
+    except (can.CanError, ValueError) as exc:
         raise CanBusError(f"cannot open CAN bus {channel.interface}:{channel.channel}: {exc}") from None
 
 

@@ -9,6 +9,7 @@ none ran, so a broken vcan setup cannot pass as green.
 
 from __future__ import annotations
 
+import os
 import socket
 from functools import lru_cache
 from pathlib import Path
@@ -44,6 +45,16 @@ def vcan_channels(item: pytest.Item) -> tuple[str, ...]:
     return tuple(marker.args) if marker is not None and marker.args else DEFAULT_VCAN_CHANNELS
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
+    """``-n auto`` (pyproject.toml): a worker per core this process may use; none (the tests run in
+    this process) on one core, e.g. in tools/vcan-run's user-mode Linux guest. The environment
+    variable PYTEST_XDIST_AUTO_NUM_WORKERS, if set, decides instead (xdist's own rule)."""
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return None
+    cores = len(os.sched_getaffinity(0))
+    return cores if cores > 1 else 0
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--require-vcan", action="store_true",
@@ -55,6 +66,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.get_closest_marker("vcan") is None:
             continue
+        item.add_marker(pytest.mark.xdist_group("vcan"))  # they share the interfaces: one worker, in turn
         if not all(vcan_usable(channel) for channel in vcan_channels(item)):
             item.add_marker(pytest.mark.skip(reason=VCAN_SKIP_REASON))
 
