@@ -66,6 +66,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.get_closest_marker("vcan") is None:
             continue
+        item.add_marker(pytest.mark.xdist_group("vcan"))  # they share the interfaces: one worker, in turn
         if not all(vcan_usable(channel) for channel in vcan_channels(item)):
             item.add_marker(pytest.mark.skip(reason=VCAN_SKIP_REASON))
 
