@@ -165,8 +165,9 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
             header = source.read(_LENGTH.size)
             if len(header) < _LENGTH.size:
                 break  # the run's process ended without CLOSE (it died): keep what it sent
-            payload = source.read(_LENGTH.unpack(header)[0])
-            if len(payload) < _LENGTH.unpack(header)[0]:
+            (size,) = _LENGTH.unpack(header)
+            payload = source.read(size)
+            if len(payload) < size:
                 break  # cut off mid-batch: the batch is lost, the file is still completed
             writing.apply(pickle.loads(payload))  # noqa: S301 - our own pipe from the process that started us
     finally:
@@ -340,4 +341,5 @@ class LogWriter(CheckedChannels):
     def _fail(self, why: str) -> None:
         if not self.failed:
             self.failed = True
-            LOG.error("%s: %s is incomplete (exit status %s)", why, self.path, self._process.poll())
+            status = None if self._local is not None else self._process.poll()
+            LOG.error("%s: %s is incomplete (exit status %s)", why, self.path, status)
