@@ -12,19 +12,22 @@ from mamba_hil.commands.startup import StartupError
 from mamba_hil.config import ConfigError
 from mamba_vocabulary import ExitCode
 
-# Each module defines register(subparsers); its parser sets func(args) -> exit status.
-COMMAND_MODULES = (
-    "mamba_hil.commands.preview",
-    "mamba_hil.commands.plot",
-    "mamba_hil.commands.busload",
-    "mamba_hil.commands.mocap_bridge",
-    "mamba_hil.commands.gait_study",
-    "mamba_hil.commands.run",
-    "mamba_hil.commands.demo",
-    "mamba_hil.commands.sim",
-    "mamba_hil.commands.ctl",
-    "mamba_hil.commands.sweep",
-)
+# Each command -> the module that registers it (register(subparsers); its parser sets func(args) -> exit
+# status). A command line imports only its command's module: the daemon does not load the simulator's
+# compiled plant, nor a preview the daemon's links (tests/test_cli_text.py holds the table to the modules).
+COMMANDS: dict[str, str] = {
+    "kinematic": "mamba_hil.commands.preview",
+    "dynamic": "mamba_hil.commands.preview",
+    "plot": "mamba_hil.commands.plot",
+    "busload": "mamba_hil.commands.busload",
+    "mocap-bridge": "mamba_hil.commands.mocap_bridge",
+    "gait": "mamba_hil.commands.gait_study",
+    "run": "mamba_hil.commands.run",
+    "demo": "mamba_hil.commands.demo",
+    "sim": "mamba_hil.commands.sim",
+    "ctl": "mamba_hil.commands.ctl",
+    "sweep": "mamba_hil.commands.sweep",
+}
 
 
 DESCRIPTION = ("Topside software for an underwater snake robot: the real-time daemon, the plant simulator "
@@ -37,11 +40,26 @@ def plain_text(text: str | None) -> str | None:
     return None if text is None else _MARKUP.sub(lambda m: m.group(1) or m.group(2), text)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_modules(argv: list[str] | None) -> list[str]:
+    """The modules to register for ``argv``: its command's alone; none without a command (``--version``,
+    or the error that one is needed); every one for top-level help or an unknown command (argparse
+    lists them). ``None``: every one."""
+    if argv is None:
+        return list(dict.fromkeys(COMMANDS.values()))
+    first = next((word for word in argv if not word.startswith("-")), None)
+    if first in COMMANDS:
+        return [COMMANDS[first]]
+    if first is None and not {"-h", "--help"} & set(argv):
+        return []
+    return list(dict.fromkeys(COMMANDS.values()))
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser for ``argv`` (default: every command's)."""
     parser = argparse.ArgumentParser(prog="mamba-hil", description=DESCRIPTION)
     parser.add_argument("--version", action="version", version=f"mamba-hil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    for name in command_modules(argv):
         importlib.import_module(name).register(sub)
     for command in sub.choices.values():  # the commands' docstrings serve as descriptions: plain words only
         command.description = plain_text(command.description)
@@ -51,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:

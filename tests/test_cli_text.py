@@ -3,6 +3,8 @@ terminal."""
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import importlib.metadata
 import fcntl
 import os
@@ -16,7 +18,7 @@ import termios
 import pytest
 from scenario_support import short_scenario
 
-from mamba_hil.cli import build_parser
+from mamba_hil.cli import COMMANDS, build_parser
 
 CLI = [sys.executable, "-m", "mamba_hil.cli"]
 
@@ -63,3 +65,22 @@ def test_the_progress_bar_shows_on_a_terminal_only(tmp_path):
     assert "sim s" in run_demo(tmp_path / "tty", terminal=True)
     piped = run_demo(tmp_path / "pipe", terminal=False)
     assert "sim s" not in piped and "\r" not in piped
+
+
+def test_the_command_table_names_every_command_its_module_registers():
+    for module in set(COMMANDS.values()):
+        parser = argparse.ArgumentParser()
+        importlib.import_module(module).register(parser.add_subparsers())
+        registered = set(parser._subparsers._group_actions[0].choices)
+        assert registered == {name for name, m in COMMANDS.items() if m == module}, module
+    assert set(build_parser()._subparsers._group_actions[0].choices) == set(COMMANDS)
+
+
+@pytest.mark.parametrize("argv", [["run", "--config", "x.yaml"], ["ctl", "status"], ["--version"]])
+def test_a_command_line_loads_its_own_command_only(argv):
+    """The daemon's start does not wait for the simulator's compiled plant or the previews (a second each,
+    five inside user-mode Linux)."""
+    probe = (f"import sys; from mamba_hil.cli import build_parser; build_parser({argv!r}); "
+             "print(sorted(m for m in ('numba', 'sim_plant', 'matplotlib', 'dask') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
