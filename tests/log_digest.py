@@ -1,10 +1,17 @@
 #!/usr/bin/env python3
 """Canonical digests of lockstep run logs, and the reference digests the lockstep runs must match.
 
-A digest holds, per channel of ``run.mcap`` and for ``summary.json``, the message count and the
-SHA-256 of the messages' content (canonical JSON, in the order written), with the fields that are
-wall-clock measurements left out (``IGNORED``): two lockstep runs of the same code and scenario have
-the same digest, and a code change that alters what a run does or logs changes it.
+A digest holds, per channel of ``run.mcap`` and for ``summary.json``, the message count, the SHA-256
+of the messages' content (canonical JSON, in the order written) with every finite float replaced by a
+placeholder, and per float field three sums over the messages (of x, x² and k·x for message k), with the
+fields that are wall-clock measurements left out (``IGNORED``). Two lockstep runs of the same code and
+scenario have the same digest; a code change that alters what a run does or logs changes it.
+
+The floats are compared within ``RTOL`` of the sums, not bit for bit: numpy and OpenBLAS pick their
+kernels by CPU (AVX-512 on one machine, AVX2 on the next), and a sine or a 3×3 product then differs in
+its last bit. Such differences stay below the joint bus's quantisation (the plant's truth is the same
+bit for bit), but a hash of the floats would tell the CPU, not the code. Every integer, flag, string,
+missing value and the order and number of messages are compared exactly.
 
 The reference (``tests/fixtures/lockstep_digests.json``) was produced by the code of commit d7c7eb4;
 a change that alters a lockstep log on purpose updates it, with the reason, in the same commit:
@@ -20,6 +27,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -60,16 +68,62 @@ def normalised(run_dir: Path) -> dict[str, list[dict[str, Any]]]:
     return {name: [_strip(m, IGNORED.get(name, frozenset())) for m in msgs] for name, msgs in sorted(channels.items())}
 
 
+RTOL = 1e-9  # of a float field's sums, relative to their magnitudes (Σ|x|, Σx², Σ|k·x|); observed: 3e-16
+FLOAT = "<float>"  # what a finite float is in the exact part of the digest
+
+
+def _split(value: Any, path: str, sums: dict[str, list[float]], k: int) -> Any:
+    """``value`` with every finite float replaced by FLOAT, its floats added to ``sums[path]``:
+    Σx, Σx², Σk·x, and for the tolerance Σ|x|, Σ|k·x| and the number of values."""
+    if isinstance(value, dict):
+        return {key: _split(v, f"{path}.{key}" if path else key, sums, k) for key, v in value.items()}
+    if isinstance(value, list):
+        return [_split(v, path + "[]", sums, k) for v in value]
+    if isinstance(value, float) and math.isfinite(value):
+        acc = sums.setdefault(path, [0.0, 0.0, 0.0, 0.0, 0.0, 0])
+        acc[0] += value
+        acc[1] += value * value
+        acc[2] += k * value
+        acc[3] += abs(value)
+        acc[4] += abs(k * value)
+        acc[5] += 1
+        return FLOAT
+    return value
+
+
 def digest(run_dir: Path) -> dict[str, dict[str, Any]]:
-    """Channel -> {count, sha256} of the normalised messages."""
+    """Channel -> {count, sha256 (of everything but the finite floats), floats (field -> its sums)}."""
     out = {}
     for name, msgs in normalised(run_dir).items():
         h = hashlib.sha256()
-        for m in msgs:
-            h.update(json.dumps(m, sort_keys=True, separators=(",", ":"), allow_nan=True).encode())
+        sums: dict[str, list[float]] = {}
+        for k, m in enumerate(msgs):
+            h.update(json.dumps(_split(m, "", sums, k), sort_keys=True, separators=(",", ":"),
+                                allow_nan=True).encode())
             h.update(b"\n")
-        out[name] = {"count": len(msgs), "sha256": h.hexdigest()}
+        out[name] = {"count": len(msgs), "sha256": h.hexdigest(), "floats": dict(sorted(sums.items()))}
     return out
+
+
+def _same_floats(a: dict[str, list[float]], b: dict[str, list[float]]) -> bool:
+    """Whether every float field has the same number of values and sums within the tolerance."""
+    if a.keys() != b.keys():
+        return False
+    for field, x in a.items():
+        y = b[field]
+        if x[5] != y[5]:
+            return False
+        magnitudes = (max(x[3], y[3]), max(x[1], y[1]), max(x[4], y[4]))
+        if any(abs(u - v) > RTOL * m for u, v, m in zip(x[:3], y[:3], magnitudes)):
+            return False
+    return True
+
+
+def _same(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return ((a["count"], a["sha256"]) == (b["count"], b["sha256"])
+            and _same_floats(a.get("floats", {}), b.get("floats", {})))
 
 
 def scenario_of(run_dir: Path) -> str:
@@ -82,7 +136,7 @@ def load_fixture() -> dict[str, Any]:
 
 def differences(expected: dict[str, dict], actual: dict[str, dict]) -> list[str]:
     """Channel names whose digest differs (or that one side lacks)."""
-    return sorted(name for name in expected.keys() | actual.keys() if expected.get(name) != actual.get(name))
+    return sorted(name for name in expected.keys() | actual.keys() if not _same(expected.get(name), actual.get(name)))
 
 
 def update(run_dirs: list[Path], reason: str, produced_by: str) -> None:
