@@ -13,12 +13,16 @@ import time
 from collections.abc import Callable
 
 
-async def sleep_until(deadline: float, spin_s: float, meanwhile: Callable[[], object] | None = None) -> None:
-    """Return at ``time.monotonic()`` >= ``deadline``; ``meanwhile`` runs on every turn of the spin."""
+async def sleep_until(deadline: float, spin_s: float, meanwhile: Callable[[], object] | None = None,
+                      until: Callable[[], bool] | None = None) -> None:
+    """Return at ``time.monotonic()`` >= ``deadline``, or in the spin as soon as ``until()`` is true;
+    ``meanwhile`` runs on every turn of the spin."""
     remaining = deadline - time.monotonic()
     if remaining > spin_s:
         await asyncio.sleep(remaining - spin_s)
     while time.monotonic() < deadline:
+        if until is not None and until():
+            return
         if meanwhile is not None:
             meanwhile()
         await asyncio.sleep(0)

@@ -50,3 +50,23 @@ class RunOutputs:
         """Close the run log (the MCAP is then complete); with ``figures_dir`` its writer draws the run's
         figures there next (``recorder.wait_for_figures``)."""
         self.recorder.close(figures_dir)
+
+
+class HeldOutputs:
+    """The control loop's sink between a pose and its references: messages are held, in order, and
+    written to ``outputs`` by :meth:`release` once the references are out, so that checking, encoding
+    and passing them on (a third of a pose's handling) is not on the pose-to-reference path."""
+
+    def __init__(self, outputs: RunOutputs) -> None:
+        self.outputs = outputs
+        self._held: list[tuple[str, dict[str, Any], float]] = []
+
+    def write(self, channel: str, message: dict[str, Any], t: float) -> None:
+        self._held.append((channel, message, t))
+
+    def release(self) -> None:
+        """Write every held message, oldest first."""
+        held, self._held = self._held, []
+        write = self.outputs.write
+        for channel, message, t in held:
+            write(channel, message, t)

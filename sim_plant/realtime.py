@@ -25,6 +25,7 @@ from sim_plant.qtm_server import QtmServer
 LOG = logging.getLogger("sim_plant.realtime")
 
 FRAME_CLOCK_SPIN_S = 0.0012  # above the event loop's 1 ms timer slack: capture frames within ~0.1 ms of their time
+HAND_OVER_S = 0.002  # after a capture, the plant's work waits this long (at most a quarter period): the daemon's tick on the pose comes first
 
 
 @dataclass
@@ -68,6 +69,7 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
                 installed.append(sig)
     period = 1.0 / s.sim.mocap.capture_rate_hz
     substeps = max(1, int(round(period / plant.params.step_s)))
+    hand_over = min(HAND_OVER_S, 0.25 * period)
     stats = SimStats()
     if live_view is not None:
         live_view.start_run(time.time_ns())
@@ -76,20 +78,23 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
     k = 0
     try:
         while not stop.is_set() and (duration_s is None or plant.t < duration_s):
-            plant.step(substeps)
-            modules.tick(plant.t)
-            server.publish(plant.t, plant.head_marker_pose())  # last: nothing of ours delays the pose's reading
+            # The capture at plant.t leaves at its moment, as QTM's camera clock sends it; the work for the
+            # next one waits a moment, so that beside the daemon (run --with-sim) it does not stand between
+            # the pose and the daemon's tick.
+            deadline = start + k * period
+            await sleep_until(deadline, FRAME_CLOCK_SPIN_S)
+            if time.monotonic() - deadline > period:
+                stats.late_steps += 1
+            server.publish(plant.t, plant.head_marker_pose())
             stats.frames += 1
+            await sleep_until(deadline + hand_over, FRAME_CLOCK_SPIN_S)
+            modules.tick(plant.t)  # the references that came in so far act from this capture on
             if live_view is not None:
                 live_view.write(ch.TRUTH, {"t": plant.t, "cm_x": float(plant.cm[0]), "cm_y": float(plant.cm[1]),
                                            "heading": float(plant.heading),
                                            "joint_angles": plant.joint_angles().tolist()}, plant.t)
+            plant.step(substeps)
             k += 1
-            deadline = start + k * period
-            lag = time.monotonic() - deadline
-            if lag > period:
-                stats.late_steps += 1
-            await sleep_until(deadline, FRAME_CLOCK_SPIN_S)  # frames on time, as QTM's camera clock sends them
     finally:
         stats.sim_time_s = plant.t
         for sig in installed:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
+
 import pytest
 
 from mamba_hil.runners.daemon import (PHASE_ACQUIRE_POSES, PHASE_REACQUIRE_S, PHASE_SLEW_S, PHASE_TARGET_S,
-                              PhaseLock)
+                                      PhaseLock, RealTimeClock)
 
 PERIOD = 0.02
 POSE_PERIOD = 0.1  # 10 Hz poses, every fifth tick
@@ -48,3 +50,37 @@ def test_a_gap_in_the_stream_or_a_reset_re_aligns_at_once():
     lock.reset()
     delays = run(lock, 5.0113, [5.0 + k * POSE_PERIOD for k in range(3)])
     assert delays[1] == pytest.approx(PHASE_TARGET_S, abs=1e-9)
+
+
+def test_the_next_pose_is_due_at_one_tick_of_five_and_at_none_once_the_stream_stops():
+    lock = PhaseLock(PERIOD)
+    deadline = 0.1 + PHASE_TARGET_S
+    lock.on_pose(0.0, deadline)
+    assert not any(lock.pose_due(deadline + k * PERIOD) for k in range(10))  # one pose: no interval yet
+    lock.on_pose(POSE_PERIOD, deadline)
+    due = [k for k in range(-2, 12) if lock.pose_due(POSE_PERIOD + k * PERIOD + PHASE_TARGET_S)]
+    assert due == [5]  # the tick right after the pose expected at 0.2 s, and no other
+    # the stream stops: the ticks after the one it was due at do not wait for it
+    assert not any(lock.pose_due(POSE_PERIOD + k * PERIOD) for k in range(6, 200))
+
+
+def test_clock_waits_a_moment_for_a_late_pose_and_not_for_one_that_is_not_due():
+    """At the tick its pose is due, a pose late by less than the wait is in that tick; at other ticks
+    the clock does not wait."""
+    async def main() -> tuple[float, float, list[float]]:
+        clock = RealTimeClock(PERIOD, meanwhile=lambda: None)
+        for _ in range(2):  # the stream's interval: two poses, right after two ticks five periods apart
+            for _ in range(5):
+                clock.ticked(await clock.next_tick())
+            clock.on_pose()
+        for k in range(4):  # four ticks with no pose due: none waits
+            clock.ticked(await clock.next_tick())
+        deadline = clock.next_deadline  # the pose is due at this tick; it comes late
+        late_by = 0.5 * clock.pose_wait_s
+        asyncio.get_running_loop().call_at(deadline + late_by, clock.on_pose)
+        tick = await clock.next_tick()
+        return deadline + late_by, clock.origin + tick.t, clock
+
+    arrival, tick_start, clock = asyncio.run(main())
+    assert tick_start >= arrival  # it waited for the pose (without waiting it would start at the deadline)
+    assert (clock.pose_waits, clock.late_poses) == (1, 1)  # and at no other tick

@@ -87,3 +87,22 @@ def test_a_deadline_in_the_past_returns_at_once_without_spinning():
     calls = []
     asyncio.run(sleep_until(time.monotonic() - 1.0, spin_s=0.005, meanwhile=lambda: calls.append(1)))
     assert calls == []
+
+
+def test_a_wait_ends_in_the_spin_as_soon_as_its_condition_holds():
+    """The daemon waits a moment for a pose that is due: the other task's write ends the wait at once."""
+    async def main() -> tuple[float, float, float]:
+        arrived = []
+
+        async def pose() -> None:
+            await asyncio.sleep(0.01)
+            arrived.append(time.monotonic())
+
+        task = asyncio.create_task(pose())
+        start = time.monotonic()
+        await sleep_until(start + 0.5, 0.5, until=lambda: bool(arrived))
+        await task
+        return start, arrived[0], time.monotonic()
+
+    start, arrival, returned = asyncio.run(main())
+    assert arrival <= returned < start + 0.25  # ended by the condition, long before the deadline

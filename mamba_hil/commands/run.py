@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "without it the daemon warns and runs at normal priority)")
     p.add_argument("--no-gc-freeze", action="store_true",
                    help="leave Python's garbage collector as it is (default: gc.freeze() when a run starts)")
+    p.add_argument("--busy-wait", action="store_true",
+                   help="spin between ticks instead of sleeping: lower latency and jitter (the loop's code stays in "
+                        "the core's caches) for one core kept busy")
     live_view.add_arguments(p)
     service_log.add_arguments(p)
     p.set_defaults(func=run)
@@ -100,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
     if args.wait_for_start:
         control = mission.scenario.control.model_copy(update={"auto_start": False})
         mission = mission.with_scenario(mission.scenario.model_copy(update={"control": control}))
-    options = RealTimeOptions(gc_freeze=not args.no_gc_freeze, fifo_priority=args.rt_priority)
+    options = RealTimeOptions(gc_freeze=not args.no_gc_freeze, fifo_priority=args.rt_priority,
+                              busy_wait=args.busy_wait)
     view = live_view.open_from_args(args)
     try:
         result = asyncio.run(run_with_sim(mission, args.runs_dir, args.persist, options, view) if args.with_sim

@@ -41,7 +41,8 @@ from mamba_vocabulary import Command
 LOG = logging.getLogger("mamba_hil.runners.daemon")
 
 SPIN_S = 0.0015  # the last part of each wait is spent yielding to the event loop, not on its timer
-PHASE_TARGET_S = 0.0006  # wanted delay from a pose's arrival to the next tick: above the arrival jitter
+PHASE_TARGET_S = 0.0001  # wanted delay from a pose's expected arrival to the next deadline (a late pose is waited for)
+POSE_WAIT_FRACTION = 0.05  # a tick due with its pose not in yet waits up to this part of a period for it
 PHASE_SLEW_S = 0.0002  # largest shift of the schedule per pose: bounds the period jitter it adds
 PHASE_REACQUIRE_S = 1.0  # after a gap this long without poses, the next ones re-align the schedule at once
 PHASE_ACQUIRE_POSES = 3  # poses that align the schedule at once (each may make one period uneven)
@@ -55,6 +56,7 @@ class RealTimeOptions:
 
     gc_freeze: bool = True  # gc.freeze() when a run starts
     fifo_priority: int | None = None  # SCHED_FIFO priority of the event loop's thread (None: SCHED_OTHER)
+    busy_wait: bool = False  # spin through the whole wait for a deadline (one core kept busy) instead of sleeping
 
 
 @dataclass
@@ -67,20 +69,26 @@ class DaemonResult:
 class PhaseLock:
     """Shifts the tick schedule towards 'shortly after each pose': at once on the first poses after
     the schedule (re)started or after a gap of ``PHASE_REACQUIRE_S`` (the very first pose of a stream
-    is often late), then slowly, so the period stays steady."""
+    is often late), then slowly, so the period stays steady. It also knows when the next pose is due
+    (one stream interval after the last), so that a tick can wait a moment for a late one."""
 
     def __init__(self, period: float) -> None:
         self.period = period
         self.shift = 0.0
         self._last_arrival = -math.inf
+        self._interval = math.inf  # between the last two poses, s
         self._acquired = 0  # poses aligned at once since the last reset
 
     def on_pose(self, arrival: float, next_deadline: float) -> None:
         error = (next_deadline - arrival - PHASE_TARGET_S) % self.period
         if error > self.period / 2:
             error -= self.period
-        if arrival - self._last_arrival > PHASE_REACQUIRE_S:
+        gap = arrival - self._last_arrival
+        if gap > PHASE_REACQUIRE_S:
             self._acquired = 0
+            self._interval = math.inf
+        else:
+            self._interval = gap
         self._last_arrival = arrival
         if self._acquired < PHASE_ACQUIRE_POSES:
             self._acquired += 1
@@ -92,6 +100,11 @@ class PhaseLock:
         shift, self.shift = self.shift, 0.0
         return shift
 
+    def pose_due(self, deadline: float) -> bool:
+        """Whether the stream's next pose belongs to the tick of ``deadline``: due within half a period
+        of it (a stream that stopped, or one slower than the ticks, is not waited for at other ticks)."""
+        return abs(self._last_arrival + self._interval - deadline) < self.period / 2
+
     def reset(self) -> None:
         """The schedule started anew (or skipped periods): align it at the next poses."""
         self.shift = 0.0
@@ -102,10 +115,15 @@ class RealTimeClock:
     """Ticks on the monotonic clock: sleeps to each deadline, running ``meanwhile`` (the joint bus's
     reading: work off the tick's path) while it waits; the schedule is phase-locked to the poses."""
 
-    def __init__(self, period: float, meanwhile: Callable[[], object]) -> None:
+    def __init__(self, period: float, meanwhile: Callable[[], object], busy_wait: bool = False) -> None:
         self.period = period
+        self.spin_s = period if busy_wait else SPIN_S  # spinning all the way keeps the core's caches on the loop
         self.phase = PhaseLock(period)
+        self.pose_wait_s = POSE_WAIT_FRACTION * period
         self._meanwhile = meanwhile
+        self._poses = 0  # poses since the last tick
+        self.pose_waits = 0  # ticks that waited for a late pose
+        self.late_poses = 0  # poses that came during such a wait (the others: lost, or later still)
         self.origin = time.monotonic()  # control time 0 (the start of the current run)
         self.restart()
 
@@ -126,12 +144,21 @@ class RealTimeClock:
 
     def on_pose(self) -> None:
         self.phase.on_pose(time.monotonic(), self.next_deadline)
+        self._poses += 1
 
     async def next_tick(self) -> Tick:
-        await sleep_until(self.next_deadline, SPIN_S, self._meanwhile)
+        await sleep_until(self.next_deadline, self.spin_s, self._meanwhile)
+        if not self._poses and self.phase.pose_due(self.next_deadline):
+            # Its pose is late: a moment's wait (that tick's period longer by as much) instead of the
+            # pose's waiting a whole period for the next tick.
+            self.pose_waits += 1
+            await sleep_until(self.next_deadline + self.pose_wait_s, self.pose_wait_s, self._meanwhile,
+                              until=lambda: self._poses > 0)
+            self.late_poses += self._poses > 0
         # One more turn: a pose written to the socket during the last one (the in-process sim) is read in
         # this turn's I/O callbacks, which run after this task resumes: without it, it would wait a period.
         await asyncio.sleep(0)
+        self._poses = 0
         start = time.monotonic()
         tick = Tick(start - self.origin, None if self._last_start is None else start - self._last_start,
                     start - self.next_deadline)
@@ -162,7 +189,7 @@ class _Daemon:
         self.link = link
         self.mocap = None
         self.core: DaemonCore | None = None
-        self.clock = RealTimeClock(1.0 / mission.scenario.control.rate_hz, joint_bus.poll)
+        self.clock = RealTimeClock(1.0 / mission.scenario.control.rate_hz, joint_bus.poll, options.busy_wait)
         self.signals = 0
         self.exit_requested = False
         self.arm_requested = asyncio.Event()
@@ -228,8 +255,9 @@ class _Daemon:
                 extra["qtm_capture"] = saving.result()
             extra |= {
                 "mocap": vars(self.mocap.stats) if self.mocap else None,
+                "late_poses": {"waits": self.clock.pose_waits, "caught": self.clock.late_poses},
                 "process": {"wall_s": round(wall, 3), "cpu_s": round(cpu, 3), "cpu_fraction": round(cpu / wall, 4),
-                            "gc_freeze": self.options.gc_freeze,
+                            "gc_freeze": self.options.gc_freeze, "busy_wait": self.options.busy_wait,
                             "scheduler": "fifo" if os.sched_getscheduler(0) == os.SCHED_FIFO else "other"},
             }
 

@@ -20,7 +20,7 @@ from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from drivers.can_capture import FrameLog
 from mamba_hil.log_writer import LogWriter
 from mamba_hil.runners import log_process
-from mamba_hil.run_outputs import Observer, RunOutputs
+from mamba_hil.run_outputs import HeldOutputs, Observer, RunOutputs
 from mamba_vocabulary import FaultKind
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil.summary import judge
@@ -98,7 +98,8 @@ class DaemonCore:
             self.recorder.open_can_log(can_log, handed_over)
         else:
             bus.start_capture(can_log, log_now)
-        self.loop = ControlLoop(mission, sink=self.outputs)
+        self._held = HeldOutputs(self.outputs)  # the loop's messages, written once its references are out
+        self.loop = ControlLoop(mission, sink=self._held)
         self.timing = TimingStats(1.0 / mission.scenario.control.rate_hz)
         bus.take_received()  # statuses from before this run (a persistent daemon between runs) are not its own
         self._pending_pose_arrival: float | None = None
@@ -163,6 +164,7 @@ class DaemonCore:
             self.timing.latencies.append(self.clock() - self._pending_pose_arrival)
             self._pending_pose_arrival = None
         # Bookkeeping after the references are out: off the latency path.
+        self._held.release()
         self.bus.poll()
         self.outputs.write(ch.JOINT_REFS, {"t": now, "enable": command.enable, "horizontal": sent,
                                             "vertical": self._vertical_refs}, now)
@@ -195,6 +197,7 @@ class DaemonCore:
     # ----- the end of a run ------------------------------------------------------------------
     def finish(self, extra: dict | None = None) -> dict:
         """Close the log, write summary.json; the plots are drawn from the log alone (by the log writer)."""
+        self._held.release()
         self.recorder.add_can_frames(self.bus.take_captured())
         self.outputs.close(figures_dir=self.run_dir)  # the log writer draws the figures from the file next
         captured = self.bus.stop_capture()

@@ -3,7 +3,7 @@
 
     python3 tools/bench/daemon.py lockstep [--scenario FILE] [--repeat N] [--profile OUT]
     python3 tools/bench/daemon.py realtime --bus inprocess [--seconds S] [--repeat N]
-                                           [--rt-priority P] [--no-gc-freeze] [--foxglove]
+                                           [--rt-priority P] [--no-gc-freeze] [--busy-wait] [--foxglove]
     tools/vcan-run -- python3 tools/bench/daemon.py realtime --bus vcan   # sim and run, two processes
 
 ``--baseline-ref REF`` runs the same benchmark on the code of commit REF too, alternating with this
@@ -224,13 +224,15 @@ def main() -> int:
     p.add_argument("--profile", type=Path, default=None, help="lockstep: cProfile of this tree's last run, to OUT")
     p.add_argument("--rt-priority", type=int, default=None, help="realtime: SCHED_FIFO priority (this tree)")
     p.add_argument("--no-gc-freeze", action="store_true", help="realtime: no gc.freeze (this tree)")
+    p.add_argument("--busy-wait", action="store_true", help="realtime: spin between ticks (this tree)")
     p.add_argument("--foxglove", action="store_true",
                    help="realtime: the live view on, with a viewer subscribed to every channel (this tree)")
     a = p.parse_args()
     scenario = (a.scenario or ROOT / "config" / "scenarios" / SCENARIOS[a.kind]).resolve()
     common = ["--scenario", str(scenario), "--bus", a.bus, "--seconds", str(a.seconds)]
     own = [*(["--rt-priority", str(a.rt_priority)] if a.rt_priority is not None else []),
-           *(["--no-gc-freeze"] if a.no_gc_freeze else []), *(["--foxglove"] if a.foxglove else [])]
+           *(["--no-gc-freeze"] if a.no_gc_freeze else []), *(["--busy-wait"] if a.busy_wait else []),
+           *(["--foxglove"] if a.foxglove else [])]
     trees = [("this tree", ROOT, Path(sys.executable), own)]
     if a.baseline_ref is not None:
         tree, python = baseline_tree(a.baseline_ref, a.baseline_dir)
