@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import pytest
 
@@ -72,15 +73,31 @@ def test_clock_waits_a_moment_for_a_late_pose_and_not_for_one_that_is_not_due():
         for _ in range(2):  # the stream's interval: two poses, right after two ticks five periods apart
             for _ in range(5):
                 clock.ticked(await clock.next_tick())
-            clock.on_pose()
+            clock.on_pose(time.monotonic())
         for k in range(4):  # four ticks with no pose due: none waits
             clock.ticked(await clock.next_tick())
         deadline = clock.next_deadline  # the pose is due at this tick; it comes late
         late_by = 0.5 * clock.pose_wait_s
-        asyncio.get_running_loop().call_at(deadline + late_by, clock.on_pose)
+        asyncio.get_running_loop().call_at(deadline + late_by, lambda: clock.on_pose(time.monotonic()))
         tick = await clock.next_tick()
         return deadline + late_by, clock.origin + tick.t, clock
 
     arrival, tick_start, clock = asyncio.run(main())
     assert tick_start >= arrival  # it waited for the pose (without waiting it would start at the deadline)
     assert (clock.pose_waits, clock.late_poses) == (1, 1)  # and at no other tick
+
+
+def test_the_schedule_follows_the_end_of_a_poses_usual_handling_and_a_slow_one_does_not_move_it():
+    lock = PhaseLock(PERIOD)
+    # the run's first pose takes 9 ms (the first use of its code), one later pose too; the rest 0.4 ms
+    handling = [0.009] + [0.0004] * 9 + [0.009] + [0.0004] * 20
+    deadline, delays = 0.0137, []
+    for k, h in enumerate(handling):
+        arrival = k * POSE_PERIOD
+        while deadline + PERIOD <= arrival:
+            deadline += PERIOD + lock.take()
+        lock.on_pose(arrival, deadline if deadline > arrival else deadline + PERIOD, arrival + h)
+        delays.append((deadline - arrival) % PERIOD)
+    # after the first three poses (aligned at once) the deadline sits the usual handling plus the target after
+    # each arrival, not half a period off as the slow first pose would have put it, nor moved by the later one
+    assert all(d == pytest.approx(0.0004 + PHASE_TARGET_S, abs=1e-6) for d in delays[4:]), delays

@@ -21,6 +21,7 @@ import math
 import os
 import signal
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +42,8 @@ from mamba_vocabulary import Command
 LOG = logging.getLogger("mamba_hil.runners.daemon")
 
 SPIN_S = 0.0015  # the last part of each wait is spent yielding to the event loop, not on its timer
-PHASE_TARGET_S = 0.0001  # wanted delay from a pose's expected arrival to the next deadline (a late pose is waited for)
+PHASE_TARGET_S = 0.0001  # wanted delay from the end of a pose's expected handling to the next deadline
+HANDLING_POSES = 8  # a pose's handling (the guidance) is expected to take the least of the last this many
 POSE_WAIT_FRACTION = 0.05  # a tick due with its pose not in yet waits up to this part of a period for it
 PHASE_SLEW_S = 0.0002  # largest shift of the schedule per pose: bounds the period jitter it adds
 PHASE_REACQUIRE_S = 1.0  # after a gap this long without poses, the next ones re-align the schedule at once
@@ -70,17 +72,22 @@ class PhaseLock:
     """Shifts the tick schedule towards 'shortly after each pose': at once on the first poses after
     the schedule (re)started or after a gap of ``PHASE_REACQUIRE_S`` (the very first pose of a stream
     is often late), then slowly, so the period stays steady. It also knows when the next pose is due
-    (one stream interval after the last), so that a tick can wait a moment for a late one."""
+    (one stream interval after the last), so that a tick can wait a moment for a late one. The target
+    is the end of the pose's handling: its arrival plus the least handling time of the last few poses
+    (a slow one, such as the run's first, does not move the schedule)."""
 
     def __init__(self, period: float) -> None:
         self.period = period
         self.shift = 0.0
         self._last_arrival = -math.inf
         self._interval = math.inf  # between the last two poses, s
+        self._handling: deque[float] = deque(maxlen=HANDLING_POSES)
         self._acquired = 0  # poses aligned at once since the last reset
 
-    def on_pose(self, arrival: float, next_deadline: float) -> None:
-        error = (next_deadline - arrival - PHASE_TARGET_S) % self.period
+    def on_pose(self, arrival: float, next_deadline: float, handled: float | None = None) -> None:
+        """A pose that arrived at ``arrival`` and whose handling ended at ``handled`` (default: at once)."""
+        self._handling.append(0.0 if handled is None else max(0.0, handled - arrival))
+        error = (next_deadline - arrival - min(self._handling) - PHASE_TARGET_S) % self.period
         if error > self.period / 2:
             error -= self.period
         gap = arrival - self._last_arrival
@@ -142,8 +149,9 @@ class RealTimeClock:
         self._last_start: float | None = None
         self.phase.reset()
 
-    def on_pose(self) -> None:
-        self.phase.on_pose(time.monotonic(), self.next_deadline)
+    def on_pose(self, arrival: float) -> None:
+        """A pose arrived at ``arrival`` (monotonic) and has just been handled."""
+        self.phase.on_pose(arrival, self.next_deadline, time.monotonic())
         self._poses += 1
 
     async def next_tick(self) -> Tick:
@@ -199,8 +207,9 @@ class _Daemon:
 
     def on_pose(self, sample: PoseSample, source: str) -> None:
         if self.core is not None:
-            self.clock.on_pose()  # the arrival, before the guidance runs
+            arrival = time.monotonic()
             self.core.on_pose(sample, source)
+            self.clock.on_pose(arrival)
 
     def state(self) -> str:
         """The lifecycle state of the run in progress, or ``idle`` between runs."""
