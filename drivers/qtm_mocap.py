@@ -36,7 +36,6 @@ from functools import partial
 from typing import Literal
 
 from qtm_rt.packet import QRTEvent, QRTPacket
-from scipy.spatial.transform import Rotation
 
 from drivers import qtm_wire as wire
 from drivers.qtm_connect import CheckedConnection, connect, data_packet
@@ -50,8 +49,6 @@ MAX_POSITION_MM = 1e7  # 10 km: anything farther is not a pose in a lab
 STALE_LIMIT = 20  # consecutive non-increasing frames: the stream is unusable, reconnect
 # Events after which QTM numbers frames afresh (a new measurement or playback).
 RESTART_EVENTS = {QRTEvent.EventConnected, QRTEvent.EventCaptureStarted, QRTEvent.EventRTfromFileStarted}
-# QTM's default ("Qualisys standard") Euler angles: R = Rx(roll) Ry(pitch) Rz(yaw), rotated axes.
-EULER_SEQUENCE = "XYZ"
 
 
 @dataclass(frozen=True)
@@ -134,8 +131,8 @@ def heading_from_matrix(matrix: tuple[float, ...]) -> float:
 def heading_from_euler(roll_deg: float, pitch_deg: float, yaw_deg: float) -> float:
     """Heading of the body's x-axis on the horizontal plane from QTM's default Euler angles
     (equal to yaw when roll and pitch are zero)."""
-    r = Rotation.from_euler(EULER_SEQUENCE, [roll_deg, pitch_deg, yaw_deg], degrees=True).as_matrix()
-    return math.atan2(r[1, 0], r[0, 0])
+    r = wire.rotation_from_euler(roll_deg, pitch_deg, yaw_deg)
+    return math.atan2(r[1][0], r[0][0])
 
 
 def parse_parameters(text: bytes | str, body: str) -> tuple[int, float]:

@@ -16,7 +16,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from drivers import qtm_wire as wire
 from drivers.qtm_wire import QRTComponentType as Component
@@ -27,10 +26,6 @@ WELCOME = "QTM RT Interface connected"
 OLDEST_VERSION = (1, 8)
 NEWEST_VERSION = (1, 28)
 MAX_NUMBER_DIGITS = 6  # a version or rate with more digits is a parse error, not a huge int
-
-# QTM's default ("Qualisys standard") Euler angles: roll about X, then pitch about the rotated Y,
-# then yaw about the twice-rotated Z, i.e. R = Rx(roll) Ry(pitch) Rz(yaw) (scipy: intrinsic "XYZ").
-EULER_SEQUENCE = "XYZ"
 
 COMPONENT_NAMES = {
     "3d": Component.Component3d,
@@ -120,7 +115,7 @@ def sixd_component(kind: Component, bodies: list[BodyPose | None]) -> bytes:
         else:
             position, res = body.position_mm, body.residual_mm
             if euler:
-                angles = Rotation.from_matrix(body.rotation).as_euler(EULER_SEQUENCE, degrees=True)
+                angles = wire.euler_from_rotation(body.rotation)
             else:
                 angles = body.rotation.flatten(order="F")  # column-major: r11 r21 r31 r12 ...
         payload += wire.POSITION.pack(*position)
