@@ -334,19 +334,21 @@ class QtmMocap:
         session = _Session(
             connection, lost, body_index, euler, frame_step=max(1, round(capture_hz / self.stream_rate_hz))
         )
-        self._session = session
         frames, components = f"frequency:{self.stream_rate_hz}", ["6deulerres" if euler else "6dres"]
-        if spec.transport == "tcp":
-            await connection.stream_frames(frames=frames, components=components,
-                                           on_packet=partial(self._on_packet, session))
-            return
-        loop = asyncio.get_running_loop()
-        local = connection.local_host
-        session.udp, _ = await loop.create_datagram_endpoint(
-            lambda: _UdpFrames(connection.peer_host, partial(self._on_datagram, session)),
-            local_addr=(local, spec.udp_port or 0))
-        session.last_arrival = time.monotonic()
-        await connection.stream_frames_udp(frames, session.udp.get_extra_info("sockname")[1], components)
+        try:
+            if spec.transport == "tcp":
+                await connection.stream_frames(frames=frames, components=components,
+                                               on_packet=partial(self._on_packet, session))
+            else:
+                session.udp, _ = await asyncio.get_running_loop().create_datagram_endpoint(
+                    lambda: _UdpFrames(connection.peer_host, partial(self._on_datagram, session)),
+                    local_addr=(connection.local_host, spec.udp_port or 0))
+                session.last_arrival = time.monotonic()
+                await connection.stream_frames_udp(frames, session.udp.get_extra_info("sockname")[1], components)
+        except BaseException:
+            session.close()  # its UDP socket too
+            raise
+        self._session = session  # connected only once QTM took the stream request
 
     def _on_event(self, event: QRTEvent) -> None:
         LOG.info("QTM event %s", event.name)

@@ -217,12 +217,13 @@ class ScriptedQtm:
     """Answers the handshake like QTM, then streams only what the test sends. The first
     ``refuse_versions`` handshakes get the version refused, as by a QTM that is still starting."""
 
-    def __init__(self, refuse_versions: int = 0, refuse_udp: bool = False) -> None:
+    def __init__(self, refuse_versions: int = 0, refuse_udp: bool = False, refuse_after_s: float = 0.0) -> None:
         self.writers: list[asyncio.StreamWriter] = []
         self.streaming = 0
         self.handshakes = 0
         self.refuse_versions = refuse_versions
         self.refuse_udp = refuse_udp
+        self.refuse_after_s = refuse_after_s  # how long a UDP stream request waits for its refusal
         self.udp_port: int | None = None  # where the last UDP stream request asked for frames
         self.server: asyncio.Server | None = None
 
@@ -251,6 +252,7 @@ class ScriptedQtm:
                 elif text.startswith("byteorder"):
                     writer.write(codec.command("Byte order is little endian"))
                 elif text.startswith("streamframes") and "udp:" in text and self.refuse_udp:
+                    await asyncio.sleep(self.refuse_after_s)
                     writer.write(codec.error("UDP streaming to that address is not allowed"))
                 elif text.startswith("streamframes") and "udp:" in text:
                     self.udp_port = int(text.split("udp:")[1].split()[0])

@@ -80,8 +80,9 @@ def test_a_silent_udp_stream_makes_the_driver_reconnect() -> None:
 
 
 def test_a_udp_stream_the_server_refuses_leaves_the_driver_retrying() -> None:
+    """Never connected, not even while a stream request waits for its refusal (a slow QTM, a loaded machine)."""
     async def scenario():
-        fake = ScriptedQtm(refuse_udp=True)
+        fake = ScriptedQtm(refuse_udp=True, refuse_after_s=0.2)
         mocap = QtmMocap(driver_spec(await fake.start(), transport="udp"), lambda pose: None)
         await mocap.start()
         assert not mocap.connected
