@@ -69,6 +69,7 @@ class GuidanceController:
         self.reference = ReferenceModel(heading.omega, heading.zeta)
         self.rate_estimator = HeadingRateEstimator(heading.derivative_filter_s)
         self.segment = 0
+        self._in_frame: tuple[int, list[CircleObstacle]] | None = None  # (segment, the obstacles in its frame)
         self._key: tuple[int, int | None] | None = None
         self._latched: tuple[int, int] | None = None  # (obstacle, nu) of the Mode-2 episode under way
         self._t: float | None = None
@@ -91,8 +92,12 @@ class GuidanceController:
                    gait_period_s=2 * math.pi / s.gait.omega_rad_s, speed_m_s=speed_m_s)
 
     def _obstacles_in_frame(self) -> list[CircleObstacle]:
-        seg = self.path.segments[self.segment]
-        return [CircleObstacle(seg.to_frame(np.asarray(o.center)), o.r_s, o.r_m) for o in self.obstacles]
+        """The obstacles in the current segment's frame (the same until the segment changes)."""
+        if self._in_frame is None or self._in_frame[0] != self.segment:
+            seg = self.path.segments[self.segment]
+            self._in_frame = (self.segment, [CircleObstacle(seg.to_frame(np.asarray(o.center)), o.r_s, o.r_m)
+                                             for o in self.obstacles])
+        return self._in_frame[1]
 
     def update(self, t: float, cm: np.ndarray, heading: float) -> ControlStep:
         """One step at sample time ``t`` with the CM estimate and the measured head heading."""

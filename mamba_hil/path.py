@@ -10,7 +10,7 @@ look-ahead point is a binary search over the cumulative arc length.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,11 +23,14 @@ class Segment:
 
     start: np.ndarray
     end: np.ndarray
+    angle: float = field(init=False)  # of the segment's x axis, rad (computed once: each update asks a dozen times)
+    _cos_sin: tuple[float, float] = field(init=False, repr=False, compare=False)
 
-    @property
-    def angle(self) -> float:
+    def __post_init__(self) -> None:
         d = self.end - self.start
-        return math.atan2(d[1], d[0])
+        angle = math.atan2(d[1], d[0])
+        object.__setattr__(self, "angle", angle)
+        object.__setattr__(self, "_cos_sin", (math.cos(angle), math.sin(angle)))
 
     @property
     def length(self) -> float:
@@ -35,13 +38,13 @@ class Segment:
 
     def to_frame(self, p: np.ndarray) -> np.ndarray:
         """World point -> (along-track, cross-track) coordinates; cross-track > 0 is left of the path."""
-        c, s = math.cos(self.angle), math.sin(self.angle)
+        c, s = self._cos_sin
         d = np.asarray(p, dtype=float) - self.start
         return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
 
     def to_world(self, q: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`to_frame`."""
-        c, s = math.cos(self.angle), math.sin(self.angle)
+        c, s = self._cos_sin
         return self.start + np.array([c * q[0] - s * q[1], s * q[0] + c * q[1]])
 
 
@@ -74,7 +77,8 @@ class PolylinePath:
         """
         stop = min(len(self.segments), index + SEARCH_WINDOW)
         rel = np.asarray(p, dtype=float) - self.waypoints[index:stop]
-        along = np.einsum("ij,ij->i", rel, self._directions[index:stop])
+        directions = self._directions[index:stop]
+        along = rel[:, 0] * directions[:, 0] + rel[:, 1] * directions[:, 1]  # per segment; einsum costs 10x
         ahead = np.flatnonzero(along < self._lengths[index:stop])
         if ahead.size:
             return index + int(ahead[0]), False
@@ -91,7 +95,8 @@ class PolylinePath:
         Beyond the last waypoint the last segment is extended. On a straight line the direction from
         ``p`` to this point is the Mode-1 reference of (4), -atan(p_y / (v / k_tran)) (docs/guidance.md).
         """
-        along = float((np.asarray(p, dtype=float) - self.waypoints[index]) @ self._directions[index])
+        (x, y), (ux, uy) = np.asarray(p, dtype=float) - self.waypoints[index], self._directions[index]
+        along = float(x * ux + y * uy)  # not a BLAS dot: its kernel, and so its last bit, depends on the CPU
         s = self._arc[index] + along + distance
         k = int(np.searchsorted(self._arc, s, side="right")) - 1
         k = min(max(k, index), len(self.segments) - 1)
