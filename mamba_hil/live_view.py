@@ -4,7 +4,10 @@ The same channels as the run's MCAP: the project's own (JSON, with their JSON Sc
 Foxglove view of them (:mod:`mamba_hil.foxglove_view`). Publishing is off the control loop's path:
 :meth:`LiveView.write` only appends to a bounded queue (the oldest message is dropped when a slow
 consumer lets it fill); a thread of its own derives, encodes and hands the messages to the server,
-one at a time with a yield between them, so it never holds the interpreter long.
+one at a time with a yield between them, so it never holds the interpreter long. The real-time daemon
+also tells it when its next tick is due (:meth:`LiveView.quiet_from`): the thread holds off from shortly
+before each deadline until the tick's references are out, so that no message of its own stands
+between a pose and its references.
 
 The server listens on loopback unless a host is given *and* allowed (``--foxglove-any-host``): the
 stream shows the lab, so offering it on the network is an explicit decision.
@@ -39,6 +42,7 @@ IDLE_S = 0.005  # the publishing thread's sleep when the queue is empty
 # activates a subscription some time after announcing it, longer on a loaded machine) has it within
 # this time; the repeats are the same message, harmless to a viewer.
 LATCH_REPEAT_S = 0.5
+QUIET_BEFORE_S = 0.002  # the publishing thread holds off this long before each tick's deadline (a message takes < 1 ms)
 
 
 class EndpointError(ConfigError):
@@ -106,6 +110,7 @@ class LiveView:
         self._view: FoxgloveView | None = None
         self.published = 0
         self.errors = 0
+        self._quiet_from = float("inf")  # monotonic time from which the thread holds off (inf: never)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._publish_forever, name="foxglove-live-view", daemon=True)
         self._thread.start()
@@ -119,6 +124,11 @@ class LiveView:
     def write(self, channel: str, message: dict[str, Any], t: float) -> None:
         self._queue.append((channel, message, t))
 
+    def quiet_from(self, deadline: float) -> None:
+        """The control loop's next tick is due at ``deadline`` (monotonic): publish until shortly before it,
+        then hold off until the next call (made once that tick's references are out)."""
+        self._quiet_from = deadline - QUIET_BEFORE_S
+
     # ----- the publishing thread --------------------------------------------------------------
     def _publish_forever(self) -> None:
         repeat_at = time.monotonic() + LATCH_REPEAT_S
@@ -127,6 +137,9 @@ class LiveView:
                 repeat_at += LATCH_REPEAT_S
                 for topic, (data, stamp) in list(self._latched.items()):
                     self._channel(topic).log(data, log_time=stamp)
+            if time.monotonic() >= self._quiet_from and not self._stop.is_set():
+                time.sleep(IDLE_S / 10)  # a tick is due: hold off until it has sent its references
+                continue
             try:
                 channel, message, t = self._queue.popleft()
             except IndexError:

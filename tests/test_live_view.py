@@ -13,8 +13,9 @@ from foxglove_ws_client import Stream, collect, connect_when_up
 from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
+from mamba_hil import live_view
 from mamba_hil import log_channels as ch
-from mamba_hil.config import CONFIG_DIR
+from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.foxglove_view import HEAD_POSE, LOG, SCENE, TF
 from mamba_hil.live_view import LOOPBACK, EndpointError, parse_endpoint
 from mamba_vocabulary import ExitCode
@@ -162,3 +163,27 @@ def test_a_non_loopback_view_without_permission_is_a_usage_error(tmp_path):
     assert proc.returncode == ExitCode.USAGE
     assert "--foxglove: 0.0.0.0 is not loopback" in err and "--foxglove-any-host" in err
     assert not any(tmp_path.iterdir())  # nothing ran
+
+
+def test_the_publishing_thread_holds_off_while_a_tick_is_due():
+    """Between QUIET_BEFORE_S before a deadline and the next schedule nothing is published; then the queue
+    goes out (and close() publishes whatever is left)."""
+    from mamba_hil.live_view import QUIET_BEFORE_S
+
+    view = live_view.LiveView(port=0)
+    try:
+        view.start_run(time.time_ns())
+        view.write(ch.MISSION, ch.mission_message(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml")), 0.0)
+        view.quiet_from(time.monotonic() + QUIET_BEFORE_S)  # a deadline right now
+        time.sleep(0.3)
+        assert view.published == 0
+        view.quiet_from(time.monotonic() + 10.0)  # the tick is done, the next one is far
+        deadline = time.monotonic() + 5.0
+        while view.published == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert view.published == 1
+        view.quiet_from(time.monotonic())
+        view.write(ch.MISSION, ch.mission_message(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml")), 0.1)
+    finally:
+        view.close()
+    assert view.published == 2  # close publishes what is queued, due tick or not

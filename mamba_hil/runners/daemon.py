@@ -122,8 +122,11 @@ class RealTimeClock:
     """Ticks on the monotonic clock: sleeps to each deadline, running ``meanwhile`` (the joint bus's
     reading: work off the tick's path) while it waits; the schedule is phase-locked to the poses."""
 
-    def __init__(self, period: float, meanwhile: Callable[[], object], busy_wait: bool = False) -> None:
+    def __init__(self, period: float, meanwhile: Callable[[], object], busy_wait: bool = False,
+                 on_schedule: Callable[[float], object] | None = None) -> None:
+        """``on_schedule(deadline)`` hears of each next deadline (monotonic) once a tick is done."""
         self.period = period
+        self._on_schedule = on_schedule
         self.spin_s = period if busy_wait else SPIN_S  # spinning all the way keeps the core's caches on the loop
         self.phase = PhaseLock(period)
         self.pose_wait_s = POSE_WAIT_FRACTION * period
@@ -148,6 +151,8 @@ class RealTimeClock:
         self.next_deadline = time.monotonic() + self.period
         self._last_start: float | None = None
         self.phase.reset()
+        if self._on_schedule is not None:
+            self._on_schedule(self.next_deadline)
 
     def on_pose(self, arrival: float) -> None:
         """A pose arrived at ``arrival`` (monotonic) and has just been handled."""
@@ -178,6 +183,8 @@ class RealTimeClock:
         if self.next_deadline < time.monotonic():  # missed whole periods: do not try to catch up
             self.next_deadline = time.monotonic() + self.period
             self.phase.reset()
+        if self._on_schedule is not None:
+            self._on_schedule(self.next_deadline)
 
     def overran(self, tick: Tick, compute: float) -> bool:
         return tick.late > OVERRUN_FRACTION * self.period or compute > self.period
@@ -197,7 +204,8 @@ class _Daemon:
         self.link = link
         self.mocap = None
         self.core: DaemonCore | None = None
-        self.clock = RealTimeClock(1.0 / mission.scenario.control.rate_hz, joint_bus.poll, options.busy_wait)
+        self.clock = RealTimeClock(1.0 / mission.scenario.control.rate_hz, joint_bus.poll, options.busy_wait,
+                                   on_schedule=None if live_view is None else live_view.quiet_from)
         self.signals = 0
         self.exit_requested = False
         self.arm_requested = asyncio.Event()
@@ -257,6 +265,8 @@ class _Daemon:
             await drive(core, self.clock)
         finally:
             wall, cpu = time.monotonic() - wall0, time.process_time() - cpu0
+            if self.live_view is not None:  # no tick is due until the next schedule starts
+                self.live_view.quiet_from(math.inf)
             extra = {}
             if capture is not None:  # saved while zero references keep going out
                 saving = asyncio.ensure_future(capture.finish(f"{core.run_dir.name}.qtm"))
