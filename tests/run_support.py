@@ -55,17 +55,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def logged_states(run_dir: Path) -> list[str]:
+    """The states in a run's (flushed, not yet closed) log; none while the log writer has not written its
+    first chunk (the run folder exists a moment before its run.mcap)."""
+    try:
+        return [m["state"] for m in runlog.load(run_dir).channel("/state")]
+    except Exception:  # noqa: BLE001 - not on disk yet, or its first chunk incomplete
+        return []
+
+
 def wait_for_state(runs: Path, state: str, proc: subprocess.Popen, timeout_s: float = STARTUP_TIMEOUT_S) -> Path:
     """Poll the daemon's (flushed, not yet closed) log under ``runs`` until it has reached ``state``."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
         for run_dir in runs.glob("*/"):
-            try:
-                states = [m["state"] for m in runlog.load(run_dir).channel("/state")]
-            except Exception:  # noqa: BLE001 - the first chunk may not be on disk yet
-                continue
-            if state in states:
+            if state in logged_states(run_dir):
                 return run_dir
         time.sleep(0.2)
     raise AssertionError(f"the daemon never reached {state}")
@@ -93,7 +98,7 @@ def rearm_then_exit(runs: Path, first: Path, lab: Path, proc: subprocess.Popen, 
 
     until(armed)
     second = next(d for d in runs.glob("*/") if d != first)
-    until(lambda: "running" in [m["state"] for m in runlog.load(second).channel("/state")])
+    until(lambda: "running" in logged_states(second))
     proc.send_signal(signal.SIGTERM)  # the second run stops in order ...
     until((second / "summary.json").exists)
     proc.send_signal(signal.SIGTERM)  # ... and a signal between runs ends the daemon
