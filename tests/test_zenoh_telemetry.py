@@ -22,7 +22,8 @@ pytestmark = DAEMON_PROCESSES
 
 @pytest.mark.timeout(300)
 def test_a_second_process_sees_telemetry_status_summary_and_the_daemon_alive(tmp_path):
-    proc = cli("run", "--with-sim", "--persist", "--config", str(short_scenario(tmp_path, 3.0)),
+    # 8 s: the client's subscription may take seconds on a loaded machine, and mode telemetry comes only while running
+    proc = cli("run", "--with-sim", "--persist", "--config", str(short_scenario(tmp_path, 8.0)),
                "--runs-dir", str(tmp_path / "runs"), "--qtm-port", str(free_port()))
     received: dict[str, list[tuple[float, dict]]] = collections.defaultdict(list)
     lock = threading.Lock()
@@ -49,7 +50,7 @@ def test_a_second_process_sees_telemetry_status_summary_and_the_daemon_alive(tmp
         if proc.poll() is None:
             proc.kill()
         out, err = proc.communicate()
-    assert proc.returncode == ExitCode.INCOMPLETE, err[-3000:]  # the last run: 3 s, not to the path end
+    assert proc.returncode == ExitCode.INCOMPLETE, err[-3000:]  # the last run: 8 s, not to the path end
     assert "listening on tcp/127.0.0.1:7447" in err  # the endpoint is logged at start
     assert status["state"] in ("stopped", "aborted") and "pose_age_s" in status and "mode" in status
     assert summary == received["summary"][-1][1] and summary["final_state"] == "stopped"
