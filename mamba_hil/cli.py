@@ -44,14 +44,15 @@ def command_modules(argv: list[str] | None) -> list[str]:
     """The modules to register for ``argv``: its command's alone; none without a command (``--version``,
     or the error that one is needed); every one for top-level help or an unknown command (argparse
     lists them). ``None``: every one."""
+    every = list(dict.fromkeys(COMMANDS.values()))
     if argv is None:
-        return list(dict.fromkeys(COMMANDS.values()))
+        return every
     first = next((word for word in argv if not word.startswith("-")), None)
     if first in COMMANDS:
         return [COMMANDS[first]]
     if first is None and not {"-h", "--help"} & set(argv):
         return []
-    return list(dict.fromkeys(COMMANDS.values()))
+    return every
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
