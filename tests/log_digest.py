@@ -123,7 +123,7 @@ def _same(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:
     if a is None or b is None:
         return a is b
     return ((a["count"], a["sha256"]) == (b["count"], b["sha256"])
-            and _same_floats(a.get("floats", {}), b.get("floats", {})))
+            and _same_floats(a["floats"], b["floats"]))
 
 
 def scenario_of(run_dir: Path) -> str:
