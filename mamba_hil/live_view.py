@@ -133,13 +133,13 @@ class LiveView:
     def _publish_forever(self) -> None:
         repeat_at = time.monotonic() + LATCH_REPEAT_S
         while not self._stop.is_set() or self._queue:
+            if time.monotonic() >= self._quiet_from and not self._stop.is_set():
+                time.sleep(IDLE_S / 10)  # a tick is due: hold off until it has sent its references
+                continue
             if time.monotonic() >= repeat_at:
                 repeat_at += LATCH_REPEAT_S
                 for topic, (data, stamp) in list(self._latched.items()):
                     self._channel(topic).log(data, log_time=stamp)
-            if time.monotonic() >= self._quiet_from and not self._stop.is_set():
-                time.sleep(IDLE_S / 10)  # a tick is due: hold off until it has sent its references
-                continue
             try:
                 channel, message, t = self._queue.popleft()
             except IndexError:
