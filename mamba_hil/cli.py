@@ -42,17 +42,17 @@ def plain_text(text: str | None) -> str | None:
 
 def command_modules(argv: list[str] | None) -> list[str]:
     """The modules to register for ``argv``: its command's alone; none without a command (``--version``,
-    or the error that one is needed); every one for top-level help or an unknown command (argparse
-    lists them). ``None``: every one."""
+    or the error that one is needed); every one for top-level help (``-h`` before any command: argparse
+    answers it at the top level, listing the commands) or an unknown command. ``None``: every one."""
     every = list(dict.fromkeys(COMMANDS.values()))
     if argv is None:
         return every
-    first = next((word for word in argv if not word.startswith("-")), None)
-    if first in COMMANDS:
-        return [COMMANDS[first]]
-    if first is None and not {"-h", "--help"} & set(argv):
+    position = next((k for k, word in enumerate(argv) if not word.startswith("-")), len(argv))
+    if {"-h", "--help"} & set(argv[:position]):
+        return every
+    if position == len(argv):
         return []
-    return every
+    return [COMMANDS[argv[position]]] if argv[position] in COMMANDS else every
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:

@@ -84,3 +84,11 @@ def test_a_command_line_loads_its_own_command_only(argv):
              "print(sorted(m for m in ('numba', 'sim_plant', 'matplotlib', 'dask') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["-h", "run"], ["--help", "ctl", "status"]])
+def test_top_level_help_lists_every_command_whatever_follows(argv, capsys):
+    with pytest.raises(SystemExit):
+        build_parser(argv).parse_args(argv)
+    listed = capsys.readouterr().out
+    assert all(name in listed for name in COMMANDS), listed
