@@ -28,6 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CHANNEL = "vcan0"
 DURATION_S = 6.0 / hil_support.RATE_SCALE
 RATE_SPAN_FRAMES = 50  # about one second at 50 Hz
+# Two sockets' stamps of one frame: inside user-mode Linux a syscall takes ~0.1-0.5 ms (1.5 ms seen).
+STAMP_TOLERANCE_S = 5e-3
 
 # The daemon side as its own process: one cycle (poll status, send references) on a fixed 50 Hz grid.
 DRIVER = """
@@ -211,11 +213,13 @@ def test_the_drivers_capture_holds_what_candump_sees_on_the_wire(processes, tmp_
     # (seen under user-mode Linux), so the capture may hold more.
     start = min((k for k, f in enumerate(frames) if f[2:] == captured[0][2:]), key=lambda k: abs(frames[k][0] - captured[0][0]))
     witnessed = [f for f in frames[start:] if f[0] <= captured[-1][0] + 1e-3]
+    # A frame candump dropped may have the same content as a later one (a module's status repeats while
+    # nothing changes): the capture's copy of the dropped one is passed over by its time, not matched.
     k = 0
     for stamp, _, ident, data in witnessed:
-        while k < len(captured) and captured[k][2:] != (ident, data):
+        while k < len(captured) and (captured[k][2:] != (ident, data) or captured[k][0] < stamp - STAMP_TOLERANCE_S):
             k += 1
         assert k < len(captured), f"candump saw {ident:03X}#{data.hex()} at {stamp}; the capture has not"
-        assert abs(captured[k][0] - stamp) <= 5e-3  # inside user-mode Linux a syscall takes ~0.1-0.5 ms (1.5 ms seen)
+        assert abs(captured[k][0] - stamp) <= STAMP_TOLERANCE_S, (ident, data.hex(), stamp, captured[k][0])
         k += 1
     assert len(witnessed) >= 0.9 * len(captured)
