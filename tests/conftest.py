@@ -1,20 +1,28 @@
-"""Project-wide pytest plumbing: the ``vcan`` marker for tests that need SocketCAN.
+"""Project-wide pytest plumbing: the ``vcan`` marker for tests that need SocketCAN, and the lab runs.
 
 ``@pytest.mark.vcan`` needs ``vcan0``; ``@pytest.mark.vcan("vcan0", "vcan1")`` names the
 interfaces. Such a test runs where they are usable (a CAN socket binds and the link is up) and is
 skipped otherwise, with the reason below. Inside ``tools/vcan-run`` they are usable everywhere.
 ``--require-vcan`` (CI, inside tools/vcan-run) fails the session if a vcan test was skipped or
 none ran, so a broken vcan setup cannot pass as green.
+
+``lab_runs``: the three lab scenarios through ``mamba-hil demo``, once per session for every module
+that reads them (mark those tests ``run_support.LAB_RUNS``: one xdist worker, so they are run once).
 """
 
 from __future__ import annotations
 
 import os
 import socket
+import subprocess
+import sys
 from functools import lru_cache
 from pathlib import Path
 
 import pytest
+
+from mamba_hil.config import CONFIG_DIR
+from run_support import LAB_SCENARIOS
 
 VCAN_SKIP_REASON = "no SocketCAN vcan here: run them with tools/vcan-run"
 DEFAULT_VCAN_CHANNELS = ("vcan0",)
@@ -43,6 +51,29 @@ def vcan_usable(channel: str) -> bool:
 def vcan_channels(item: pytest.Item) -> tuple[str, ...]:
     marker = item.get_closest_marker("vcan")
     return tuple(marker.args) if marker is not None and marker.args else DEFAULT_VCAN_CHANNELS
+
+
+@pytest.fixture(scope="session")
+def lab_runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
+    """The three lab scenarios through ``mamba-hil demo`` (the command users run), side by side: one
+    process each, so every core works. name -> (completed process, run folder)."""
+    started = {}
+    try:
+        for name in LAB_SCENARIOS:
+            out = tmp_path_factory.mktemp(name)
+            args = [sys.executable, "-m", "mamba_hil.cli", "demo", "--scenario",
+                    str(CONFIG_DIR / "scenarios" / f"{name}.yaml"), "--out", str(out), "--quiet"]
+            started[name] = (out, subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        runs = {}
+        for name, (out, proc) in started.items():
+            stdout, stderr = proc.communicate(timeout=900)
+            runs[name] = (subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), next(out.glob("*/")))
+        return runs
+    finally:
+        for _, proc in started.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:

@@ -19,6 +19,10 @@ STARTUP_TIMEOUT_S = 120.0
 # start them as processes share one pytest-xdist worker (pyproject.toml: --dist loadgroup), so that
 # no two of their tests run at once.
 DAEMON_PROCESSES = pytest.mark.xdist_group("daemon-processes")
+# The lab scenarios that conftest.py's session fixture ``lab_runs`` runs once; the tests that read those runs
+# share one worker, so that it is run once, not once per worker.
+LAB_SCENARIOS = ("fig6", "fig7", "fig8")
+LAB_RUNS = pytest.mark.xdist_group("lab-runs")
 
 
 def cli(*args: str, **kwargs) -> subprocess.Popen:

@@ -2,8 +2,6 @@
 
 import asyncio
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ import log_digest
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.runners.lockstep import field_run
+from run_support import LAB_RUNS, LAB_SCENARIOS
 
 CONTROL_CHANNELS = ("/guidance", "/control", "/joint_refs")
 
@@ -20,38 +19,13 @@ def short(mission, duration_s):
     return mission.with_scenario(mission.scenario.model_copy(update={"duration_s": duration_s}))
 
 
-LAB_SCENARIOS = ("fig6", "fig7", "fig8")
-
-
-@pytest.fixture(scope="module")
-def lab_runs(tmp_path_factory):
-    """The three lab scenarios through ``mamba-hil demo`` (the command users run), side by side: one
-    process each, so every core works. name -> (completed process, run folder)."""
-    started = {}
-    try:
-        for name in LAB_SCENARIOS:
-            out = tmp_path_factory.mktemp(name)
-            args = [sys.executable, "-m", "mamba_hil.cli", "demo", "--scenario",
-                    str(CONFIG_DIR / "scenarios" / f"{name}.yaml"), "--out", str(out), "--quiet"]
-            started[name] = (out, subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-        runs = {}
-        for name, (out, proc) in started.items():
-            stdout, stderr = proc.communicate(timeout=900)
-            runs[name] = (subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), next(out.glob("*/")))
-        return runs
-    finally:
-        for _, proc in started.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
-
-
 @pytest.fixture(params=LAB_SCENARIOS)
 def lab_run(request, lab_runs):
     proc, run_dir = lab_runs[request.param]
     return request.param, proc, run_dir
 
 
+@LAB_RUNS
 def test_lab_scenario_avoids_the_obstacle_and_returns_to_the_path(lab_run):
     name, proc, run_dir = lab_run
     assert proc.returncode == 0, proc.stderr
@@ -65,6 +39,7 @@ def test_lab_scenario_avoids_the_obstacle_and_returns_to_the_path(lab_run):
     assert "r_s violated:       no" in proc.stdout and str(run_dir) in proc.stdout
 
 
+@LAB_RUNS
 def test_lab_scenario_log_is_complete_and_consistent_with_the_rates(lab_run):
     name, _, run_dir = lab_run
     log = runlog.load(run_dir)
@@ -94,6 +69,7 @@ def test_lab_scenario_log_is_complete_and_consistent_with_the_rates(lab_run):
         assert (run_dir / name_).stat().st_size > 0
 
 
+@LAB_RUNS
 def test_lab_scenario_log_is_the_reference_log(lab_run):
     """The lockstep log is the one of the reference code (d7c7eb4), apart from the changes recorded in
     tests/fixtures/lockstep_digests.json with their reasons (tests/log_digest.py says how to add one)."""

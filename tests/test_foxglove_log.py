@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import json
 import math
 
-import jsonschema
+import jsonschema_rs
 import pytest
 from foxglove_support import decode_strictly, message_class
 from mcap.reader import make_reader
@@ -16,24 +15,28 @@ from mamba_hil import log_channels as ch
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.foxglove_view import CM_ESTIMATE, CM_TRUE, HEAD, HEAD_POSE, LOG, SCENE, TF, WORLD
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
-from mamba_hil.runners.lockstep import field_run
+from run_support import LAB_RUNS
+
+pytestmark = LAB_RUNS
 
 FOXGLOVE_SCHEMAS = {TF: "foxglove.FrameTransform", SCENE: "foxglove.SceneUpdate",
                     HEAD_POSE: "foxglove.PoseInFrame", LOG: "foxglove.Log"}
 
 
 @pytest.fixture(scope="module")
-def demo_log(tmp_path_factory):
-    """fig7 in lockstep (obstacle on the path: both modes); topic -> [(log_time, decoded message)]."""
-    result = asyncio.run(field_run(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), tmp_path_factory.mktemp("runs")))
+def demo_log(lab_runs):
+    """fig7 through ``mamba-hil demo`` (obstacle on the path: both modes): its summary.json, the MCAP's summary,
+    and topic -> [(log_time, decoded message)], every message checked against its channel's schema."""
+    _, run_dir = lab_runs["fig7"]
     messages = collections.defaultdict(list)
-    with open(result.run_dir / "run.mcap", "rb") as f:
+    with open(run_dir / "run.mcap", "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         classes = {}
         for schema, channel, message in reader.iter_messages():
             if channel.message_encoding == "json":
-                validator = classes.setdefault(channel.topic, jsonschema.Draft202012Validator(json.loads(schema.data)))
+                # jsonschema-rs: the same Draft 2020-12 validation as jsonschema, six times as fast over 70k messages
+                validator = classes.setdefault(channel.topic, jsonschema_rs.Draft202012Validator(json.loads(schema.data)))
                 data = json.loads(message.data)
                 validator.validate(data)
             else:
@@ -43,7 +46,7 @@ def demo_log(tmp_path_factory):
                 data = decode_strictly(cls, message.data)
             assert message.log_time == message.publish_time
             messages[channel.topic].append((message.log_time, data))
-    return result, summary, messages
+    return json.loads((run_dir / "summary.json").read_text()), summary, messages
 
 
 def stamp_ns(message) -> int:
@@ -85,7 +88,7 @@ def test_transforms_put_the_head_and_both_cms_in_the_world(demo_log):
 
 
 def test_the_scene_has_the_path_obstacles_links_and_mode_text(demo_log):
-    result, _, messages = demo_log
+    run_summary, _, messages = demo_log
     mission = load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml")
     entities = collections.defaultdict(list)
     for _, update in messages[SCENE]:
@@ -109,9 +112,9 @@ def test_the_scene_has_the_path_obstacles_links_and_mode_text(demo_log):
 
 
 def test_the_log_channel_tells_state_changes_mode_switches_and_the_stop_reason(demo_log):
-    result, _, messages = demo_log
+    run_summary, _, messages = demo_log
     lines = [m.message for _, m in messages[LOG]]
     assert "state wait -> armed (poses valid and every module reporting)" in lines
     switches = [line for line in lines if line.startswith("switch to")]
-    assert len(switches) == len(result.summary["estimated"]["mode_switches"]) >= 2
-    assert lines[-1] == f"run ended: stopped ({result.summary['stop_reason']})"
+    assert len(switches) == len(run_summary["estimated"]["mode_switches"]) >= 2
+    assert lines[-1] == f"run ended: stopped ({run_summary['stop_reason']})"
