@@ -8,6 +8,8 @@ head-marker pose exactly this way.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,11 +49,13 @@ def head_center_from_marker(marker_xy: np.ndarray, heading: float, offset: tuple
     return np.asarray(marker_xy, dtype=float) - np.array([c * ox - s * oy, s * ox + c * oy])
 
 
-def marker_from_head_center(center_xy: np.ndarray, heading: float, offset: tuple[float, float]) -> np.ndarray:
-    """Inverse of :func:`head_center_from_marker`: where the mocap body origin is."""
-    c, s = np.cos(heading), np.sin(heading)
+def marker_from_head_center(center_xy: Sequence[float], heading: float,
+                            offset: tuple[float, float]) -> tuple[float, float]:
+    """Inverse of :func:`head_center_from_marker`: where the mocap body origin is (plain floats: the
+    simulated QTM places it at every capture)."""
+    c, s = math.cos(heading), math.sin(heading)
     ox, oy = offset
-    return np.asarray(center_xy, dtype=float) + np.array([c * ox - s * oy, s * ox + c * oy])
+    return float(center_xy[0]) + (c * ox - s * oy), float(center_xy[1]) + (s * ox + c * oy)
 
 
 def links_from_head(head_center: np.ndarray, heading: float, joint_angles: np.ndarray, link_length: float) -> LinkPoses:

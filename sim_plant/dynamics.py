@@ -24,6 +24,8 @@ Every function here is pure and vectorised over any leading axes (one robot or a
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -72,10 +74,17 @@ def link_centers(params: PlantParams, theta: np.ndarray, p: np.ndarray) -> np.nd
     return np.stack((x, y), axis=-1)
 
 
-def head_center(params: PlantParams, theta: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """The head link's centre (..., 2): the last row of :func:`link_centers`, without the others."""
-    row = _structure(params.n_links, params.half_length)[1][-1]
-    return np.stack((p[..., 0] - np.cos(theta) @ row, p[..., 1] - np.sin(theta) @ row), axis=-1)
+@lru_cache(maxsize=16)
+def _head_row(n: int, half_length: float) -> tuple[float, ...]:
+    return tuple(_structure(n, half_length)[1][-1].tolist())
+
+
+def head_center(params: PlantParams, theta: Sequence[float], p: Sequence[float]) -> tuple[float, float]:
+    """One robot's head link centre: the last row of :func:`link_centers`, without the others, in plain
+    floats (it runs at every mocap capture, where numpy's per-call cost is most of the work)."""
+    row = _head_row(params.n_links, params.half_length)
+    return (p[0] - sum([r * math.cos(t) for r, t in zip(row, theta)]),
+            p[1] - sum([r * math.sin(t) for r, t in zip(row, theta)]))
 
 
 def link_velocities(params: PlantParams, theta: np.ndarray, dtheta: np.ndarray, dp: np.ndarray) -> np.ndarray:

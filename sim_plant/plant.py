@@ -124,10 +124,12 @@ class Plant:
 
     def head_marker_pose(self) -> tuple[float, float, float, float]:
         """(x, y, z, heading) of the mocap body on the head link, as QTM would report it (SI, rad)."""
-        heading = self.heading
-        head_center = dynamics.head_center(self.params, self._batch.theta[self._i], self._batch.cm[self._i])
+        n = self.params.n_links
+        state = self._batch.y[self._i, : n + 2].tolist()  # theta_1..theta_N, then the CM
+        heading = state[n - 1]
+        head_center = dynamics.head_center(self.params, state[:n], state[n:])
         x, y = marker_from_head_center(head_center, heading, self.params.head_marker_offset)
-        return float(x), float(y), self.params.head_marker_height, heading
+        return x, y, self.params.head_marker_height, heading
 
     def joint_torques(self) -> np.ndarray:
         return self._batch.joint_torques()[self._i]

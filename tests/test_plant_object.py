@@ -7,9 +7,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from mamba_hil.config import CONFIG_DIR, load_robot
 from mamba_hil.kinematics import links_from_head, marker_from_head_center
+from sim_plant import dynamics
 from sim_plant.batch import BatchPlant
 from sim_plant.params import PlantParams
 from sim_plant.plant import Plant
@@ -144,3 +148,15 @@ def test_a_large_batch_gives_its_robots_the_result_of_a_small_one():
     big.step(100)
     small.step(100)
     np.testing.assert_allclose(big.y[:2], small.y, atol=1e-10)
+
+
+@settings(max_examples=300, deadline=None)
+@given(arrays(float, (3, ROBOT.n_links), elements=st.floats(-1e6, 1e6, allow_nan=False)))
+def test_joint_angles_and_rates_are_the_difference_matrix_bit_for_bit(theta):
+    """The batch's phi = theta_i - theta_{i+1} (a slice difference) is D theta exactly, as the dynamics use it."""
+    batch = BatchPlant(PARAMS, 3)
+    n = ROBOT.n_links
+    batch.y = np.concatenate((theta, np.zeros((3, 2)), theta[:, ::-1], np.zeros((3, 2))), axis=1)
+    d = dynamics.difference_matrix(n)
+    assert np.array_equal(batch.joint_angles(), theta @ d.T)
+    assert np.array_equal(batch.joint_rates(), theta[:, ::-1] @ d.T)
