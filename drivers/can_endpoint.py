@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import can
 
-from drivers.joint_protocol import Frame, FrameError, JointProtocol, MalformedFrame
+from drivers.joint_protocol import Frame, FrameError, JointProtocol, MalformedFrame, shared_protocol
 from drivers.joint_spec import CanChannel
 
 
@@ -84,7 +84,7 @@ class CanEndpoint:
 
     def __init__(self, stats: EndpointStats, *, bus: can.BusABC | None = None, channel: CanChannel | None = None,
                  protocol: JointProtocol | None = None) -> None:
-        self.protocol = protocol or JointProtocol()
+        self.protocol = protocol or shared_protocol()
         self.stats = stats
         self._owns_bus = bus is None
         if bus is None:

@@ -21,7 +21,7 @@ import numpy as np
 
 from drivers.can_capture import CanCapture, CapturedFrame, HandedOverCapture
 from drivers.can_endpoint import CanBusError, CanEndpoint, EndpointStats
-from drivers.joint_protocol import Frame, JointProtocol, Status
+from drivers.joint_protocol import Frame, JointProtocol, Status, shared_protocol
 from drivers.joint_spec import CanChannel, JointBusSpec, JointModule
 
 LOG = logging.getLogger(__name__)
@@ -104,7 +104,7 @@ class JointBus(CanEndpoint):
         clock: Callable[[], float] = time.monotonic,
         protocol: JointProtocol | None = None,
     ) -> None:
-        protocol = protocol or JointProtocol()
+        protocol = protocol or shared_protocol()
         unsupported = sorted(m.node_id for m in spec.modules if m.node_id not in protocol.node_ids)
         if unsupported:
             raise CanBusError(f"node IDs {unsupported} have no messages in {protocol.dbc_path}")
@@ -152,22 +152,12 @@ class JointBus(CanEndpoint):
         previous = track.status
         if previous is not None:
             track.missed += (frame.sequence - previous.sequence - 1) % 256
-        lag = (track.counter - frame.applied_counter) % 256
+        module = track.module
+        # positional, in ModuleStatus's field order: 18 of these a tick, and keywords cost twice as much
         track.status = status = ModuleStatus(
-            node_id=frame.node_id,
-            axis=track.module.axis,
-            joint=track.module.joint,
-            angle=frame.angle,
-            temperature_c=frame.temperature_c,
-            enabled=frame.enabled,
-            mode=frame.mode,
-            faults=frame.faults,
-            applied_counter=frame.applied_counter,
-            reference_lag=lag,
-            sequence=frame.sequence,
-            missed_status=track.missed,
-            last_seen=self.clock(),
-        )
+            frame.node_id, module.axis, module.joint, frame.angle, frame.temperature_c, frame.enabled,
+            frame.mode, frame.faults, frame.applied_counter, (track.counter - frame.applied_counter) % 256,
+            frame.sequence, track.missed, self.clock())
         self._received.append(status)
 
     # --- state ----------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 from copy import deepcopy
+from functools import lru_cache
 from pathlib import Path
 from typing import NamedTuple
 
@@ -141,6 +142,9 @@ class JointProtocol:
                 raise ValueError(f"{self.dbc_path}: {message.name} has the signals {codec.signal_names}, "
                                  f"the protocol expects {SIGNALS[kind]} in this order")
             self._by_id[message.frame_id] = (kind, node, codec)
+        # node -> (frame ID, its codec's encode): what a sender needs, in one lookup
+        self._reference_encoders = {n: (m.frame_id, self._by_id[m.frame_id][2].encode) for n, m in self._references.items()}
+        self._status_encoders = {n: (m.frame_id, self._by_id[m.frame_id][2].encode) for n, m in self._statuses.items()}
         mode_signal = next(iter(self._statuses.values())).get_signal_by_name("Mode")
         self._mode_names: dict[int, str] = {int(k): str(v) for k, v in mode_signal.choices.items()}
         self._mode_values = {name: value for value, name in self._mode_names.items()}
@@ -177,14 +181,11 @@ class JointProtocol:
 
     # --- encoding -------------------------------------------------------------------------
 
-    def _frame(self, frame_id: int, values: tuple) -> can.Message:
-        """The frame with ``values`` in the DBC's signal order; ValueError for one outside its range."""
-        data = self._by_id[frame_id][2].encode(values)
-        return CanFrame(arbitration_id=frame_id, is_extended_id=False, data=data)
-
     def encode_reference(self, node_id: int, angle: float, enable: bool, counter: int) -> can.Message:
         """A reference frame; ValueError for values outside the DBC's ranges."""
-        return self._frame(self._references[node_id].frame_id, (float(angle), int(bool(enable)), counter % 256))
+        frame_id, encode = self._reference_encoders[node_id]
+        return CanFrame(arbitration_id=frame_id, is_extended_id=False,
+                        data=encode((float(angle), 1 if enable else 0, counter % 256)))
 
     def encode_status(self, status: Status) -> can.Message:
         bits = self._bits_by_faults.get(frozenset(status.faults))
@@ -194,12 +195,13 @@ class JointProtocol:
             float(status.angle),
             float(status.temperature_c),
             status.applied_counter % 256,
-            int(bool(status.enabled)),
+            1 if status.enabled else 0,
             *bits,
             self._mode_values[status.mode],  # KeyError for a mode the DBC does not define
             status.sequence % 256,
         )
-        return self._frame(self._statuses[status.node_id].frame_id, values)
+        frame_id, encode = self._status_encoders[status.node_id]
+        return CanFrame(arbitration_id=frame_id, is_extended_id=False, data=encode(values))
 
     # --- decoding -------------------------------------------------------------------------
 
@@ -224,3 +226,17 @@ class JointProtocol:
         # range check admits defined modes only
         return Status(node, float(values[0]), float(values[1]), values[2], bool(values[3]),
                       self._mode_names[values[9]], self._faults_by_bits[values[4:9]], values[10])
+
+
+@lru_cache(maxsize=8)
+def _loaded(path: str, mtime_ns: int, size: int) -> JointProtocol:
+    return JointProtocol(path)
+
+
+def shared_protocol(dbc_path: Path | str = DBC_PATH) -> JointProtocol:
+    """The protocol of ``dbc_path``, loaded once per process and version of the file: loading and compiling
+    the DBC takes a fifth of a second, and the daemon's bus, the emulated modules and every run of a
+    process share it (a :class:`JointProtocol` is not changed after it is loaded)."""
+    path = Path(dbc_path).resolve()
+    stat = path.stat()
+    return _loaded(str(path), stat.st_mtime_ns, stat.st_size)

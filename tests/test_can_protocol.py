@@ -17,6 +17,7 @@ from drivers.joint_protocol import (
     Status,
     UnknownFrame,
     frame_bits_worst_case,
+    shared_protocol,
 )
 from mamba_hil.config import CONFIG_DIR, load_robot
 
@@ -122,3 +123,15 @@ def test_worst_case_frame_lengths():
     assert frame_bits_worst_case(8, extended=True) == 160
     with pytest.raises(ValueError):
         frame_bits_worst_case(9)
+
+
+def test_the_shared_protocol_is_loaded_once_per_version_of_the_dbc(tmp_path):
+    assert shared_protocol() is shared_protocol() is shared_protocol(str(DBC_PATH))
+    copy = tmp_path / "joints.dbc"
+    copy.write_text(DBC_PATH.read_text())
+    first = shared_protocol(copy)
+    assert first is not shared_protocol() and first is shared_protocol(copy)
+    # an edited file is loaded anew: here a module's reference moves to another frame ID
+    copy.write_text(DBC_PATH.read_text().replace("BO_ 513 ", "BO_ 1793 ", 1))
+    edited = shared_protocol(copy)
+    assert edited is not first and 1793 in {m.frame_id for m in edited.db.messages}
