@@ -115,8 +115,9 @@ def test_kinematic_preview_drifts_with_the_current_and_the_default_holds_the_pat
     fig7 = load_mission(SCENARIOS / "fig7.yaml")
     paper, _ = run_kinematic(with_current(fig7, (0.0, 0.04), obstacles=[], method="none"))
     held, _ = run_kinematic(with_current(fig7, (0.0, 0.04), obstacles=[]))
-    # The paper's law settles where k_tran * y * U / v balances the current: y = c * Delta / U = 0.67 m.
-    assert paper["final_cross_track_mean_m"] == pytest.approx(0.04 * 2.5 / 0.15, abs=0.05)
+    # The paper's law settles where k_tran * y * U / v balances the current: y = c * Delta / U (0.49 m).
+    speed = fig7.scenario.kinematic.speed_m_s
+    assert paper["final_cross_track_mean_m"] == pytest.approx(0.04 * 2.5 / speed, abs=0.05)
     assert abs(held["final_cross_track_mean_m"]) < 0.05
 
 

@@ -30,6 +30,9 @@ from mamba_vocabulary import Command, FaultKind
 MAX_WAYPOINTS = 50_000  # a GPS track or a planner's polyline sampled every few cm (and a file of <= 1 MiB)
 MAX_OBSTACLES = MAX_ITEMS  # each is checked at every guidance update
 MAX_RADIUS_M = 1000.0
+# The robot's ground speed in still water with the lab gait (fig6-8 on the dynamic plant): what the current
+# observer assumes and what the kinematic preview swims at, unless a scenario says otherwise.
+STILL_WATER_SPEED_M_S = 0.205
 MAX_SPEED_M_S = 5.0  # the robot swims at 0.1-0.3 m/s; currents in the field stay below this
 MAX_DURATION_S = 4 * 3600.0  # one run
 MAX_KINEMATIC_STEPS = 2_000_000  # duration_s / kinematic.step_s: a preview of a few seconds
@@ -87,7 +90,7 @@ class CurrentSpec(StrictModel):
     integral_gain: bounded(0.0, 10.0) = 0.03  # sigma of the integral LOS
     integral_band_m: bounded(0.0, 100.0, low_open=True) = 0.15  # integrate only this close to the path
     max_crab_deg: bounded(0.0, 60.0, low_open=True) = 35.0  # limit of either heading correction
-    speed_m_s: bounded(0.01, 2.0) = 0.205  # the gait's still-water speed (observer)
+    speed_m_s: bounded(0.01, 2.0) = STILL_WATER_SPEED_M_S  # the gait's still-water speed (observer)
     observer_time_s: bounded(0.5, 600.0) = 8.0  # observer low-pass time constant
     max_current_m_s: bounded(0.0, 2.0, low_open=True) = 0.15  # the estimate saturates here
     observer_max_turn_deg_s: bounded(0.0, 90.0, low_open=True) = 2.0  # learn only while swimming straight
@@ -138,7 +141,7 @@ class GaitSpec(StrictModel):
 class KinematicSpec(StrictModel):
     """The kinematic vehicle of ``mamba-hil kinematic``: constant speed, first-order heading lag."""
 
-    speed_m_s: Speed = 0.15
+    speed_m_s: Speed = STILL_WATER_SPEED_M_S  # the robot's, so that the preview's times are the robot's
     heading_lag_s: bounded(0.01, 600.0) = 1.0
     step_s: bounded(1e-4, 1.0) = 0.02
 
