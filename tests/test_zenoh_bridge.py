@@ -13,11 +13,13 @@ import signal
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from drivers.qtm_mocap import QtmDriverSpec, QtmMocap
 from drivers.zenoh_link import ZenohLink
 from mamba_hil import cli
+from mamba_hil.stop_signals import STOP_SIGNALS
 from drivers.zenoh_settings import SessionSpec
 from mamba_hil.config.lab import QtmSpec
 from mamba_hil.config.scenario import MocapSim
@@ -118,3 +120,31 @@ def test_the_bridge_refuses_a_remote_endpoint_without_access_control(tmp_path, c
     assert cli.main(["mocap-bridge", "--config", str(tmp_path / "lab.yaml")]) == 2
     err = capsys.readouterr().err
     assert "zenoh.listen: tcp/0.0.0.0:7447" in err and "access_control" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("sig", STOP_SIGNALS, ids=lambda s: s.name)
+def test_every_stop_signal_ends_the_bridge_in_order_with_its_summary(tmp_path, sig):
+    """A dropped ssh session (SIGHUP) stops the bridge as Ctrl-C and a service stop do: exit 0, summary."""
+    lab = {"name": "bridge-test", "qtm": {"host": "127.0.0.1", "port": free_port()},  # no QTM there
+           "zenoh": {"listen": [endpoint(free_port())]}}
+    (tmp_path / "lab.yaml").write_text(yaml.safe_dump(lab))
+
+    async def run() -> tuple[int | None, list[str], str]:
+        bridge = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "mamba_hil.cli", "mocap-bridge", "--config", str(tmp_path / "lab.yaml"),
+            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        try:
+            first = await asyncio.wait_for(bridge.stdout.readline(), WAIT_S)
+            assert b"not reachable yet" in first, first
+            bridge.send_signal(sig)
+            out, err = await asyncio.wait_for(bridge.communicate(), WAIT_S)
+            return bridge.returncode, [first.decode(), *out.decode().splitlines()], err.decode()
+        finally:
+            if bridge.returncode is None:
+                bridge.kill()
+                await bridge.wait()
+
+    returncode, out, err = asyncio.run(run())
+    assert returncode == 0, err
+    assert out[-1].startswith("mocap-bridge: forwarded 0 poses"), out

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import signal
 import sys
 from collections import Counter
 from pathlib import Path
@@ -23,6 +22,7 @@ from drivers.zenoh_settings import SessionSpec
 from mamba_hil.arguments import RUN_SECONDS
 from mamba_hil.commands.zenoh_session import check_lab
 from mamba_hil.config import LabConfig, load_lab
+from mamba_hil.stop_signals import STOP_SIGNALS
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil.timebase import TimeBase
 
@@ -59,12 +59,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def bridge(lab: LabConfig, duration_s: float | None, spec: SessionSpec, view=None) -> int:
-    """Forward poses until SIGINT/SIGTERM or ``duration_s``; print a one-line summary. ``view``
+    """Forward poses until a stop signal (SIGINT, SIGTERM, SIGHUP) or ``duration_s``; print a one-line summary. ``view``
     (:class:`mamba_hil.live_view.LiveView`) shows every pose."""
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
-    signals = (signal.SIGINT, signal.SIGTERM)
-    for sig in signals:
+    for sig in STOP_SIGNALS:
         with contextlib.suppress(NotImplementedError, RuntimeError):  # not the main thread/Unix
             loop.add_signal_handler(sig, stop.set)
     forwarded: Counter[str] = Counter()
@@ -93,7 +92,7 @@ async def bridge(lab: LabConfig, duration_s: float | None, spec: SessionSpec, vi
     finally:
         await mocap.stop()
         link.close()
-        for sig in signals:
+        for sig in STOP_SIGNALS:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
     qtm, zenoh_stats = mocap.stats, link.stats
