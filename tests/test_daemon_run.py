@@ -188,6 +188,14 @@ def test_a_persistent_daemon_is_rearmed_for_a_second_run(short_scenario, tmp_pat
     first = wait_for_state(runs, "running", proc)
     ctl("stop", lab)
     wait_for_state(runs, "stopped", proc)
+    # Between the runs: the state the last one ended in (a status sent in the last 80 ms before the log's
+    # "stopped" may still say "stopping": the answer is the latest status, and a later one follows).
+    for _ in range(3):
+        between = ctl("status", lab)
+        assert between.returncode == 0, between.stderr
+        if json.loads(between.stdout)["state"] == "stopped":
+            break
+    assert json.loads(between.stdout)["state"] == "stopped", between.stdout
     second = rearm_then_exit(runs, first, lab, proc)
     assert proc.returncode == 0
     for run_dir in (first, second):

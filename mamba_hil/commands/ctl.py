@@ -10,7 +10,9 @@ answers whether its lifecycle took it. So ctl tells apart:
 - no daemon: no zenoh session answers on the endpoints (not running, or our credentials were
   refused), or the one there serves no commands: exit 8 (``NO_DAEMON``).
 
-``status`` prints the daemon's next status telemetry (sent while a run is in progress).
+``status`` prints the daemon's last status (its ``P/status`` queryable: during a run the latest 10 Hz
+status, between the runs of a ``--persist`` daemon the state the last run ended in), or, from a daemon
+that has not sent one yet, its next status telemetry.
 """
 
 from __future__ import annotations
@@ -123,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _status(link, where: str) -> int:
+    last = link.query("status", REPLY_TIMEOUT_S)
+    if last is not None:
+        print(json.dumps(last))
+        return ExitCode.OK
     got = threading.Event()
     status: dict = {}
 

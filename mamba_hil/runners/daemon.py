@@ -292,7 +292,10 @@ class _Daemon:
                 with contextlib.suppress(Exception):
                     self.joint_bus.send_references([0.0] * self.mission.robot.n_joints)
                 summary = finish()
-        self.link.publish_telemetry("summary", summary)  # also the answer to P/summary queries
+        # the state the run ended in (the answer to P/status queries until the next run's telemetry), then
+        # the summary (also the answer to P/summary queries)
+        self.link.publish_telemetry("status", core.status())
+        self.link.publish_telemetry("summary", summary)
         return DaemonResult(core.run_dir, summary, summary["outcome"]["exit_code"])
 
     def _qtm_capture(self, core: DaemonCore):
