@@ -215,16 +215,12 @@ class EmulatedModules(CanEndpoint):
                   if node.leak or node.rejected or mode in _FAULT_MODES or temperature > OVER_TEMPERATURE_C
                   else _NO_FAULTS)
         low, high = self._angle_range
-        status = Status(
-            node_id=node.module.node_id,
-            angle=min(max(angle, low), high) if math.isfinite(angle) else 0.0,
-            temperature_c=min(max(temperature, self._temperature_range[0]), self._temperature_range[1]),
-            applied_counter=node.last_counter or 0,
-            enabled=node.reference_enabled,
-            mode=mode,
-            faults=faults,
-            sequence=node.sequence,
-        )
+        status = Status(  # positional, in the field order (node_id, angle, temperature_c, applied_counter,
+            # enabled, mode, faults, sequence): 18 a tick
+            node.module.node_id,
+            min(max(angle, low), high) if math.isfinite(angle) else 0.0,
+            min(max(temperature, self._temperature_range[0]), self._temperature_range[1]),
+            node.last_counter or 0, node.reference_enabled, mode, faults, node.sequence)
         node.sequence = (node.sequence + 1) % 256
         self.send(self.protocol.encode_status(status))
 
