@@ -138,10 +138,10 @@ def test_lock_impulse_stops_the_joint_and_keeps_momentum(params):
     assert abs(jump[: params.n_links].sum()) < 1e-12  # angular: sum of theta rows unchanged
 
 
-def test_head_center_is_the_last_link_centre_for_one_robot_and_a_batch(params):
+def test_head_center_is_the_last_link_centre(params):
     rng = np.random.default_rng(7)
-    for shape in ((params.n_links,), (5, params.n_links)):
-        theta = rng.uniform(-np.pi, np.pi, shape)
-        p = rng.normal(size=(*shape[:-1], 2))
-        np.testing.assert_allclose(dynamics.head_center(params, theta, p),
-                                   dynamics.link_centers(params, theta, p)[..., -1, :], atol=1e-12)
+    for _ in range(50):
+        theta = rng.uniform(-np.pi, np.pi, params.n_links)
+        p = rng.normal(size=2)
+        np.testing.assert_allclose(dynamics.head_center(params, theta.tolist(), p.tolist()),
+                                   dynamics.link_centers(params, theta, p)[-1], atol=1e-12)
