@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -59,6 +60,12 @@ def bus_time(tap: can.BusABC) -> float:
     return tap.clock() if isinstance(tap, InProcessBus) else time.time()
 
 
+def clock_offset(log_clock: Callable[[], float], tap: can.BusABC) -> float:
+    """log time − frame time, both read now, once the tap is open: opening it takes milliseconds inside
+    user-mode Linux, and a "now" read before would shift every captured frame by that much."""
+    return log_clock() - bus_time(tap)
+
+
 class _OnRunClock(can.Listener):
     """Hands each frame to ``writer`` with its timestamp moved by ``offset_s`` (a copy: frames may be shared)."""
 
@@ -89,10 +96,10 @@ class CanCapture:
         self._notifier = can.Notifier(tap, [self._listener], timeout=NOTIFIER_TIMEOUT_S)
 
     @classmethod
-    def start(cls, bus: can.BusABC, path: Path | str, log_time_now: float) -> CanCapture:
-        """Capture the channel of ``bus``; ``log_time_now`` is now on the clock of the run's other logs."""
+    def start(cls, bus: can.BusABC, path: Path | str, log_clock: Callable[[], float]) -> CanCapture:
+        """Capture the channel of ``bus``; ``log_clock()`` is now on the clock of the run's other logs."""
         tap = open_tap(bus)
-        return cls(tap, path, log_time_now - bus_time(tap))
+        return cls(tap, path, clock_offset(log_clock, tap))
 
     def stop(self) -> int:
         """Write what is still waiting, close the file and the tap; the number of frames written."""
@@ -120,13 +127,13 @@ class HandedOverCapture:
         self.frames = 0
 
     @classmethod
-    def start(cls, bus: can.BusABC, log_time_now: float) -> HandedOverCapture:
+    def start(cls, bus: can.BusABC, log_clock: Callable[[], float]) -> HandedOverCapture:
         """Tap the channel of ``bus`` (ValueError unless it is an ``inprocess`` bus)."""
         tap = open_tap(bus)
         if not isinstance(tap, InProcessBus):
             tap.shutdown()
             raise ValueError(f"only an in-process bus can hand its frames over, not a {type(bus).__name__}")
-        return cls(tap, log_time_now - bus_time(tap))
+        return cls(tap, clock_offset(log_clock, tap))
 
     def take(self) -> list[CapturedFrame]:
         """Every frame heard since the last call, oldest first."""

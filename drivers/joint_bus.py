@@ -205,24 +205,23 @@ class JointBus(CanEndpoint):
 
     # --- the capture ----------------------------------------------------------------------
 
-    def start_capture(self, path: Path | str, log_time_now: float) -> bool:
+    def start_capture(self, path: Path | str, log_clock: Callable[[], float]) -> bool:
         """Every frame on the bus into ``path`` (``.log``: candump -L) until :meth:`stop_capture`, stamped on
-        the clock that reads ``log_time_now`` now. False (and a warning) where the bus cannot be tapped."""
+        ``log_clock``'s time. False (and a warning) where the bus cannot be tapped."""
         self.stop_capture()
         try:
-            self._capture = CanCapture.start(self.bus, path, log_time_now)
+            self._capture = CanCapture.start(self.bus, path, log_clock)
         except (ValueError, OSError, can.CanError) as exc:
             LOG.warning("no CAN capture in %s: %s", path, exc)
             return False
         return True
 
-    def hand_over_capture(self, log_time_now: float) -> str | None:
+    def hand_over_capture(self, log_clock: Callable[[], float]) -> str | None:
         """Capture every frame on an ``inprocess`` bus for another process to write (:meth:`take_captured`,
-        stamped on the clock that reads ``log_time_now`` now); the channel's name, or None (and no
-        capture) for any other bus."""
+        stamped on ``log_clock``'s time); the channel's name, or None (and no capture) for any other bus."""
         self.stop_capture()
         try:
-            capture = HandedOverCapture.start(self.bus, log_time_now)
+            capture = HandedOverCapture.start(self.bus, log_clock)
         except ValueError:
             return None
         self._capture = capture

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -51,9 +52,9 @@ def capture_traffic(tmp_path, handed_over: bool, log_offset: float) -> tuple[Pat
     bus = JointBus(joint_bus_spec(ROBOT), bus=daemon_end, clock=lambda: now["t"])
     modules = EmulatedModules(ROBOT, StillPlant(), bus=modules_end)
     log = tmp_path / ("handed-over.log" if handed_over else "can.log")
-    frame_log = FrameLog(log, bus.hand_over_capture(log_offset)) if handed_over else None
+    frame_log = FrameLog(log, bus.hand_over_capture(lambda: now["t"] + log_offset)) if handed_over else None
     try:
-        assert frame_log is not None or bus.start_capture(log, log_time_now=log_offset)
+        assert frame_log is not None or bus.start_capture(log, lambda: now["t"] + log_offset)
         for k in range(50):
             now["t"] = 0.02 * k
             bus.poll()
@@ -84,6 +85,34 @@ def test_every_frame_of_both_ends_is_in_the_log_with_its_send_time_on_the_log_cl
         DB.get_message_by_name(f"JointStatus_{m.node_id:02d}").frame_id for m in ROBOT.modules]
 
 
+def test_the_capture_reads_its_clocks_once_the_tap_is_open(tmp_path, monkeypatch):
+    """A tap that is slow to open (milliseconds inside user-mode Linux) does not shift the captured times:
+    a frame on the virtual bus (stamped with time.time()) keeps its stamp in a log on time.time()."""
+    from drivers import can_capture
+
+    def slow_tap(bus):
+        tap = open_tap(bus)
+        time.sleep(0.05)
+        return tap
+
+    open_tap = can_capture.open_tap
+    monkeypatch.setattr(can_capture, "open_tap", slow_tap)
+    channel = f"slow-tap-{uuid.uuid4().hex}"
+    daemon_end, modules_end = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    bus = JointBus(joint_bus_spec(ROBOT), bus=daemon_end)
+    try:
+        assert bus.start_capture(tmp_path / "can.log", time.time)
+        bus.send_references(np.zeros(ROBOT.n_joints))
+        sent = [modules_end.recv(timeout=1.0) for _ in ROBOT.modules]
+        assert bus.stop_capture() == len(ROBOT.modules)
+    finally:
+        bus.close()
+        daemon_end.shutdown()
+        modules_end.shutdown()
+    stamps = [_stamp(line) for line in _lines(tmp_path / "can.log")]
+    assert stamps == pytest.approx([m.timestamp for m in sent], abs=2e-3)  # 50 ms off on the earlier code
+
+
 def test_frames_handed_over_to_another_writer_make_the_same_file(tmp_path):
     """The in-process bus's frames handed over (to the log writer's process in a run) give the file
     that the capture thread writes, line for line."""
@@ -108,7 +137,7 @@ def test_a_bus_that_cannot_be_tapped_runs_without_a_capture(tmp_path, caplog):
     plain = PlainBus()
     bus = JointBus(joint_bus_spec(ROBOT), bus=plain)
     try:
-        assert not bus.start_capture(tmp_path / "can.log", 0.0)
+        assert not bus.start_capture(tmp_path / "can.log", time.time)
         assert "no CAN capture" in caplog.text and bus.stop_capture() is None
         bus.send_references(np.zeros(ROBOT.n_joints))
         assert bus.stats.tx == len(ROBOT.modules)

@@ -28,8 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 CHANNEL = "vcan0"
 DURATION_S = 6.0 / hil_support.RATE_SCALE
 RATE_SPAN_FRAMES = 50  # about one second at 50 Hz
-# Two sockets' stamps of one frame: inside user-mode Linux a syscall takes ~0.1-0.5 ms (1.5 ms seen).
-STAMP_TOLERANCE_S = 5e-3
+# The capture's stamps are the kernel's, as candump's, moved by its log clock (here time.time) minus the
+# kernel's, read back to back: a syscall each inside user-mode Linux (~0.1 ms). Before the two were read
+# around the tap's opening, every frame was 2-6 ms early there.
+STAMP_TOLERANCE_S = 1e-3
 
 # The daemon side as its own process: one cycle (poll status, send references) on a fixed 50 Hz grid.
 DRIVER = """
@@ -43,7 +45,7 @@ mission = load_mission(sys.argv[1])
 robot = mission.robot
 bus = JointBus(joint_bus_spec(robot), CanChannel("socketcan", sys.argv[2]))
 if len(sys.argv) > 4:  # a capture of the bus into this file, on the kernel's clock (as candump stamps)
-    assert bus.start_capture(sys.argv[4], time.time())
+    assert bus.start_capture(sys.argv[4], time.time)
 period, duration = 1.0 / mission.scenario.control.rate_hz, float(sys.argv[3])
 phi = np.radians(np.linspace(-20.0, 20.0, robot.n_joints))
 t0 = time.monotonic()

@@ -92,12 +92,13 @@ class DaemonCore:
         self.outputs.write(ch.MISSION, ch.mission_message(mission), self.clock())
         # can.log on the MCAP's clock (Unix time, the run's start + t): an in-process bus hands its frames to
         # the log writer's process, any other bus is read by a capture thread of this process
-        can_log, log_now = self.run_dir / run_folder.CAN_LOG_NAME, time_base.epoch_ns(self.clock()) * 1e-9
-        handed_over = bus.hand_over_capture(log_now)
+        can_log = self.run_dir / run_folder.CAN_LOG_NAME
+        log_clock = lambda: time_base.epoch_ns(self.clock()) * 1e-9  # noqa: E731 - the Unix time of the MCAP
+        handed_over = bus.hand_over_capture(log_clock)
         if handed_over is not None:
             self.recorder.open_can_log(can_log, handed_over)
         else:
-            bus.start_capture(can_log, log_now)
+            bus.start_capture(can_log, log_clock)
         self._held = HeldOutputs(self.outputs)  # the loop's messages, written once its references are out
         self.loop = ControlLoop(mission, sink=self._held)
         self.timing = TimingStats(1.0 / mission.scenario.control.rate_hz)

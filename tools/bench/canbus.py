@@ -72,7 +72,7 @@ def tick(ticks: int, interface: str, capture: str | None = None) -> float:
     modules = EmulatedModules(ROBOT, _StillPlant(), bus=ends[1])
     phi = np.radians(np.linspace(-20, 20, ROBOT.n_joints))
     if capture is not None:
-        daemon.start_capture(capture, 0.0)
+        daemon.start_capture(capture, lambda: now["t"])
     try:
         started = time.perf_counter()
         for k in range(ticks):
