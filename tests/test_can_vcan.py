@@ -215,8 +215,8 @@ def test_the_drivers_capture_holds_what_candump_sees_on_the_wire(processes, tmp_
     # (seen under user-mode Linux), so the capture may hold more.
     start = min((k for k, f in enumerate(frames) if f[2:] == captured[0][2:]), key=lambda k: abs(frames[k][0] - captured[0][0]))
     witnessed = [f for f in frames[start:] if f[0] <= captured[-1][0] + 1e-3]
-    # A frame candump dropped may have the same content as a later one (a module's status repeats while
-    # nothing changes): the capture's copy of the dropped one is passed over by its time, not matched.
+    # A frame candump dropped is passed over by its time, never matched to a later frame of the same
+    # content (the counters in the frames wrap after 256).
     k = 0
     for stamp, _, ident, data in witnessed:
         while k < len(captured) and (captured[k][2:] != (ident, data) or captured[k][0] < stamp - STAMP_TOLERANCE_S):
