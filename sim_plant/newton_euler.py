@@ -80,7 +80,8 @@ def accelerations(
     bx, by = rhs_x[0], rhs_y[0]
     for j in range(nj):
         if j > 0:
-            # W = Q_j C^-1; C <- D_j - W Q_j; b <- rhs_j - W b.
+            # W = Q_j C^-1; C <- D_j - W Q_j; b <- rhs_j - W b (C^-1: the previous row's inverse).
+            ixx, ixy, iyy = inv[-1]
             qxx, qxy, qyy = q_xx[j], q_xy[j], q_yy[j]
             wxx, wxy = qxx * ixx + qxy * ixy, qxx * ixy + qxy * iyy
             wyx, wyy = qxy * ixx + qyy * ixy, qxy * ixy + qyy * iyy

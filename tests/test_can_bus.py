@@ -11,8 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from drivers.can_endpoint import CanInterfaceMissing
 from drivers.joint_bus import JointBus, sanitize_references
 from drivers.joint_protocol import DBC_PATH
+from drivers.joint_spec import CanChannel
 from mamba_hil.can_wiring import can_channel, joint_bus_spec
 from mamba_hil.config import CONFIG_DIR, load_robot
 
@@ -257,10 +259,7 @@ def test_both_ends_from_a_virtual_lab_spec_meet_in_process():
         modules.close()
 
 
-def _open_missing_channel() -> "CanInterfaceMissing":
-    from drivers.can_endpoint import CanInterfaceMissing
-    from drivers.joint_spec import CanChannel
-
+def _open_missing_channel() -> CanInterfaceMissing:
     with pytest.raises(CanInterfaceMissing, match="^cannot open CAN bus socketcan:nosuchcan0: ") as info:
         JointBus(SPEC, CanChannel("socketcan", "nosuchcan0"))
     assert info.value.channel == CanChannel("socketcan", "nosuchcan0")
@@ -280,8 +279,7 @@ def test_a_channel_that_does_not_exist_is_a_missing_interface():
 def test_other_bus_errors_are_the_drivers_line_not_a_missing_interface():
     from dataclasses import replace
 
-    from drivers.can_endpoint import CanBusError, CanInterfaceMissing
-    from drivers.joint_spec import CanChannel
+    from drivers.can_endpoint import CanBusError
     from mamba_hil.commands.startup import can_unavailable
 
     unknown_node = replace(SPEC, modules=(replace(SPEC.modules[0], node_id=63),))
