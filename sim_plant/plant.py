@@ -124,10 +124,9 @@ class Plant:
 
     def head_marker_pose(self) -> tuple[float, float, float, float]:
         """(x, y, z, heading) of the mocap body on the head link, as QTM would report it (SI, rad)."""
-        n = self.params.n_links
-        state = self._batch.y[self._i, : n + 2].tolist()  # theta_1..theta_N, then the CM
-        heading = state[n - 1]
-        head_center = dynamics.head_center(self.params, state[:n], state[n:])
+        theta, cm = (part.tolist() for part in dynamics.split_state(self.params, self._batch.y[self._i])[:2])
+        heading = theta[-1]
+        head_center = dynamics.head_center(self.params, theta, cm)
         x, y = marker_from_head_center(head_center, heading, self.params.head_marker_offset)
         return x, y, self.params.head_marker_height, heading
 
