@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
+import os
 import re
 import sys
 
@@ -87,5 +89,26 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def entry() -> None:
+    """The ``mamba-hil`` console script. Once the command and every exit handler are done, the process
+    ends without the interpreter's teardown: freeing numba's compiled plant alone kept every simulated
+    run waiting 0.2-0.5 s after its last file was closed (docs/benchmarks.md)."""
+    code: list[int] = []
+    atexit.register(_end_at_once, code)  # registered before any other: runs after every other exit handler
+    code.append(main())
+    sys.exit(code[0])
+
+
+def _end_at_once(code: list[int]) -> None:
+    if not code:  # main() raised: the interpreter reports it and ends as usual
+        return
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed, or a reader gone
+            pass
+    os._exit(code[0])
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -175,6 +175,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 CHANNELS: tuple[str, ...] = tuple(SCHEMAS)
+FIGURE_CHANNELS = (MISSION, GUIDANCE, CONTROL, CM, TRUTH)  # what the run's figures (mamba_hil.plots) read
 
 # JSON type name -> Python types accepted for it (numpy scalars and arrays are converted on write).
 _PY_TYPES: dict[str, tuple[type, ...]] = {

@@ -3,7 +3,7 @@
 :class:`LogWriter` has the recorder's surface (``write``, ``flush_if_due``, ``close``, ``counts``,
 ``rejected``). It checks every message against its channel's schema and encodes it at once, so the
 caller learns at once whether a message was refused, as with :class:`mamba_hil.recording.RunRecorder`.
-The encoded records go, a tick's worth at a time, through a pipe to ``python -m mamba_hil.log_writer``
+The encoded records go, a tick's worth at a time, through a pipe to ``python -m mamba_hil.runners.log_process``
 on the machine's other core. That process owns the MCAP file: it writes the records, derives and
 writes their Foxglove view (:class:`mamba_hil.foxglove_view.FoxgloveView`), puts complete chunks on
 disk when told to flush, and completes the file at the end.
@@ -36,7 +36,7 @@ import struct
 import subprocess
 import sys
 from pathlib import Path
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any, BinaryIO, Protocol
 
 import orjson
@@ -45,11 +45,13 @@ from mamba_hil import log_channels as ch
 from mamba_hil.foxglove_view import SCHEMAS as FOXGLOVE_SCHEMAS
 from mamba_hil.foxglove_view import FoxgloveView
 from mamba_hil.recording import FLUSH_INTERVAL_S, CheckedChannels, RunRecorder
+from mamba_hil.runlog import RunLog
 
 LOG = logging.getLogger(__name__)
 _LENGTH = struct.Struct("<I")  # each batch on the pipe: its length, then the pickled list of operations
 PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux's default maximum): seconds of records while the writer starts
 CLOSE_TIMEOUT_S = 60.0  # how long close() waits for the writer to complete the file
+KEPT_MESSAGES_MAX = 100_000  # decoded messages kept for the figures (~80 MB; fig7's run: 12,600)
 
 
 WRITER_MODULE = "mamba_hil.runners.log_process"  # the writer's entry point (python -m)
@@ -61,6 +63,13 @@ class _Op(enum.IntEnum):
     CLOSE = 2  # (CLOSE, figures_dir): complete the file, report, then draw the run's figures (None: none)
     CAN_LOG = 3  # (CAN_LOG, path, channel): open the CAN capture's file
     CAN_FRAMES = 4  # (CAN_FRAMES, frames): (timestamp, id, extended, data) tuples into it
+
+
+class DrawFigures(Protocol):
+    """Draws a run's figures into ``run_dir``: from ``log`` (the figures' channels, kept as the file holds
+    them), or from the completed file when that is None; returns their paths."""
+
+    def __call__(self, run_dir: str, log: RunLog | None) -> list[str]: ...
 
 
 class FrameSink(Protocol):
@@ -77,33 +86,61 @@ class LogFile:
     The view of a tick's messages is derived at the tick's ``/loop_timing`` record, which the run writes
     after its references are out. A failure of the view is counted in ``view_errors`` and never stops
     the log.
+
+    The messages of the ``kept`` channels are also kept, decoded, as the file holds them, so that the
+    run's figures need not read the file back (:meth:`kept_log`); a run longer than
+    :data:`KEPT_MESSAGES_MAX` of them drops its copy, and its figures are drawn from the file.
     """
 
-    def __init__(self, path: Path | str, start_epoch_ns: int) -> None:
+    def __init__(self, path: Path | str, start_epoch_ns: int, kept: Collection[str] = ()) -> None:
+        self.path = Path(path)
         self.recorder = RunRecorder(path, start_epoch_ns=start_epoch_ns)  # flushed when the run's process says
         self.view = FoxgloveView(start_epoch_ns)
         self.view_errors = 0
-        self._pending: list[tuple[str, bytes, float]] = []
+        self._pending: list[tuple[str, bytes, float, bool]] = []
+        self._kept: dict[str, list[dict[str, Any]]] | None = {channel: [] for channel in kept}
+        self._kept_count = 0
 
     def add(self, channel: str, data: bytes, t: float, derive: bool) -> None:
         self.recorder.write_checked(channel, data, t)
-        if derive:
-            self._pending.append((channel, data, t))
+        if derive or (self._kept is not None and channel in self._kept):
+            self._pending.append((channel, data, t, derive))
             if channel == ch.LOOP_TIMING:
                 self.derive_pending()
 
     def derive_pending(self) -> None:
-        """Record the Foxglove view of the records added since the last call."""
+        """Record the Foxglove view of the records added since the last call, and keep the kept ones."""
         pending, self._pending = self._pending, []
-        for channel, data, t in pending:
+        for channel, data, t, derive in pending:
+            message = orjson.loads(data)
+            self._keep(channel, message)
+            if not derive:
+                continue
             try:
-                for topic, derived in self.view.derive(channel, orjson.loads(data), t):
+                for topic, derived in self.view.derive(channel, message, t):
                     self.recorder.write_foxglove(topic, derived, t)
             except Exception:  # noqa: BLE001 - a view's bug must not cost the run its log
                 self.view_errors += 1
                 if self.view_errors == 1:
                     LOG.exception("log writer: deriving the Foxglove view of %s failed (further failures are counted)",
                                   channel)
+
+    def _keep(self, channel: str, message: dict[str, Any]) -> None:
+        if self._kept is None or channel not in self._kept:
+            return
+        self._kept_count += 1
+        if self._kept_count > KEPT_MESSAGES_MAX:
+            self._kept = None  # a long run: its figures read the file, its memory stays bounded
+        else:
+            self._kept[channel].append(message)
+
+    def kept_log(self) -> RunLog | None:
+        """The kept channels as :func:`mamba_hil.runlog.load` would read them from the completed file;
+        None if the copy was dropped."""
+        if self._kept is None:
+            return None
+        return RunLog(path=self.path, messages={name: msgs for name, msgs in self._kept.items() if msgs},
+                      complete=True)
 
     def flush(self) -> None:
         self.recorder.flush()
@@ -118,8 +155,9 @@ class LogFile:
 class _Writing:
     """What the writer does with the operations, in its own process (:func:`serve`) or in the run's."""
 
-    def __init__(self, path: str, start_epoch_ns: int, frame_log: Callable[[str, str], FrameSink] | None) -> None:
-        self.log = LogFile(path, start_epoch_ns)
+    def __init__(self, path: str, start_epoch_ns: int, frame_log: Callable[[str, str], FrameSink] | None,
+                 kept: Collection[str]) -> None:
+        self.log = LogFile(path, start_epoch_ns, kept)
         self.frame_log = frame_log
         self.frames: FrameSink | None = None
         self.closed = False
@@ -145,21 +183,22 @@ class _Writing:
         return report
 
 
-def _figures_report(draw_figures: Callable[[str], list[str]], figures_dir: str) -> dict[str, Any]:
+def _figures_report(draw_figures: DrawFigures, writing: _Writing) -> dict[str, Any]:
+    assert writing.figures_dir is not None
     try:
-        return {"figures": draw_figures(figures_dir)}
+        return {"figures": draw_figures(writing.figures_dir, writing.log.kept_log())}
     except Exception as exc:  # noqa: BLE001 - told to the run's process, which logs it
         return {"figures_error": f"{type(exc).__name__}: {exc}"}
 
 
 def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
           frame_log: Callable[[str, str], FrameSink] | None = None,
-          draw_figures: Callable[[str], list[str]] | None = None) -> None:
+          draw_figures: DrawFigures | None = None) -> None:
     """Write the records read from ``source`` into ``path`` until CLOSE or the end of the pipe, then
     complete the file and send the report to ``reply``. ``frame_log(path, channel)`` opens the CAN
-    capture's file when the run hands its frames over; ``draw_figures(run_dir)`` draws the run's figures
-    from the completed file when CLOSE asks for them, and a second report says how that went."""
-    writing = _Writing(path, start_epoch_ns, frame_log)
+    capture's file when the run hands its frames over; ``draw_figures`` draws the run's figures when
+    CLOSE asks for them, and a second report says how that went."""
+    writing = _Writing(path, start_epoch_ns, frame_log, ch.FIGURE_CHANNELS if draw_figures is not None else ())
     try:
         while not writing.closed:
             header = source.read(_LENGTH.size)
@@ -173,7 +212,7 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
     finally:
         _report(reply, writing.finish())
     if writing.figures_dir is not None and draw_figures is not None:
-        _report(reply, _figures_report(draw_figures, writing.figures_dir))
+        _report(reply, _figures_report(draw_figures, writing))
 
 
 def _report(reply: BinaryIO, report: dict[str, Any]) -> None:
@@ -204,7 +243,7 @@ class LogWriter(CheckedChannels):
 
     def __init__(self, path: Path | str, start_epoch_ns: int, flush_interval_s: float = FLUSH_INTERVAL_S, *,
                  own_process: bool | None = None, frame_log: Callable[[str, str], FrameSink] | None = None,
-                 draw_figures: Callable[[str], list[str]] | None = None) -> None:
+                 draw_figures: DrawFigures | None = None) -> None:
         super().__init__()
         self.path = Path(path)
         self.start_epoch_ns = start_epoch_ns
@@ -220,7 +259,8 @@ class LogWriter(CheckedChannels):
         self.own_process = own_process_by_default() if own_process is None else own_process
         self._local: _Writing | None = None
         if not self.own_process:
-            self._local = _Writing(str(self.path), start_epoch_ns, frame_log)
+            self._local = _Writing(str(self.path), start_epoch_ns, frame_log,
+                                   ch.FIGURE_CHANNELS if draw_figures is not None else ())
             return
         self._process = subprocess.Popen(
             [sys.executable, "-m", WRITER_MODULE, str(self.path), str(start_epoch_ns)],
@@ -260,7 +300,7 @@ class LogWriter(CheckedChannels):
 
     def close(self, figures_dir: Path | str | None = None) -> None:
         """Send what is left, let the writer complete the file and take its counts. With ``figures_dir``
-        the writer then draws the run's figures there from the file: :meth:`wait_for_figures`."""
+        the writer then draws the run's figures there (:class:`DrawFigures`): :meth:`wait_for_figures`."""
         with self._lock:
             if self._closed:
                 return
@@ -290,7 +330,7 @@ class LogWriter(CheckedChannels):
         if self._local is not None:
             if self._draw_figures is None or self._local.figures_dir is None:
                 return None
-            report: dict[str, Any] | None = _figures_report(self._draw_figures, self._local.figures_dir)
+            report: dict[str, Any] | None = _figures_report(self._draw_figures, self._local)
         else:
             report = self._read_report()
         self._end()

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import io
 import math
+import multiprocessing
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,6 @@ from mamba_hil import log_channels as ch
 from mamba_hil.runlog import RunLog
 
 FIGURE_NAMES = ("trajectory.png", "heading.png", "phi0.png")
-CHANNELS = (ch.MISSION, ch.GUIDANCE, ch.CONTROL, ch.CM, ch.TRUTH)  # what the figures read from a log
 _DPI = 120
 _SWITCH_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 0.9}
 _MODE2_SHADE = {"color": "tab:orange", "alpha": 0.08, "linewidth": 0}
@@ -203,16 +204,33 @@ def prepare() -> None:
     fig.savefig(io.BytesIO(), format="png", dpi=_DPI)
 
 
-def save_figures(log: RunLog, out_dir: Path | str) -> list[Path]:
-    """Draw the three figures into ``out_dir``; returns their paths."""
+def save_figures(log: RunLog, out_dir: Path | str, processes: int = 1) -> list[Path]:
+    """Draw the three figures into ``out_dir``; returns their paths.
+
+    With ``processes`` > 1 they are drawn side by side: this process draws its share, forked copies of
+    it draw the rest from the log they inherit (no copy of it is sent). Fork only a process that runs no
+    other thread (the log writer's process, not the run's)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for name, draw in zip(FIGURE_NAMES, (trajectory_figure, heading_figure, phi0_figure)):
-        path = out / name
+    jobs = [(draw, out / name) for name, draw in zip(FIGURE_NAMES, (trajectory_figure, heading_figure, phi0_figure))]
+    shares = [jobs[k::processes] for k in range(max(1, min(processes, len(jobs))))]
+    fork = multiprocessing.get_context("fork")
+    children = [fork.Process(target=_draw_all, args=(log, share), name=f"draw {share[0][1].name}", daemon=True)
+                for share in shares[1:]]
+    for child in children:
+        child.start()
+    _draw_all(log, shares[0])
+    for child in children:
+        child.join()
+    failed = [child.name for child in children if child.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"{', '.join(failed)}: the drawing process failed (its traceback is on stderr)")
+    return [path for _, path in jobs]
+
+
+def _draw_all(log: RunLog, share: list[tuple[Callable[[RunLog], Figure], Path]]) -> None:
+    for draw, path in share:
         draw(log).savefig(path, dpi=_DPI)
-        paths.append(path)
-    return paths
 
 
 def _mark_switches(ax: Axes, log: RunLog) -> None:

@@ -28,6 +28,28 @@ def test_version_is_the_installed_distribution_s():
     assert out.strip() == f"mamba-hil {importlib.metadata.version('mamba-hil')}"
 
 
+ENDING = """
+import atexit, sys
+from mamba_hil import cli
+
+def main():
+    atexit.register(lambda: open(sys.argv[1], "w").write("ran"))  # as a command's library would
+    sys.stdout.write("x" * 100_000)  # still in the buffer when main returns
+    return 7
+
+cli.main = main
+cli.entry()
+"""
+
+
+def test_the_console_script_keeps_its_status_its_output_and_every_exit_handler(tmp_path):
+    """It ends without the interpreter's teardown, but only after every exit handler ran."""
+    marker = tmp_path / "handler"
+    proc = subprocess.run([sys.executable, "-c", ENDING, str(marker)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 7, proc.stderr
+    assert proc.stdout == "x" * 100_000 and marker.read_text() == "ran"
+
+
 def test_no_help_text_holds_restructuredtext_markup():
     parser = build_parser()
     commands = parser._subparsers._group_actions[0].choices

@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from mamba_hil import log_channels as ch
-from mamba_hil import plots, runlog
+from mamba_hil import log_writer, plots, runlog
 from mamba_hil.log_writer import LogFile, LogWriter
 from mamba_hil.runners import log_process
 from mamba_hil.recording import CheckedChannels, encode_json
@@ -126,8 +126,33 @@ def test_records_are_encoded_as_the_recorder_encodes_them(tmp_path):
     assert [data for topic, _, data in records(tmp_path / "run.mcap") if topic == ch.CONTROL] == [encode_json(message)]
 
 
+def test_the_kept_messages_are_what_the_file_holds(tmp_path):
+    """Every channel kept (the figures keep five): the copy equals the completed file read back, the
+    refused NaN's /faults entry (not derived) in its place among the derived ones."""
+    log_file = _InProcess(tmp_path / "run.mcap")
+    log_file.file = LogFile(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS, kept=ch.CHANNELS)
+    for channel, message, t in run_messages():
+        log_file.write(channel, message, t)
+    log_file.file.close()
+    kept = log_file.file.kept_log()
+    assert kept is not None and kept.messages == runlog.load(tmp_path / "run.mcap").messages
+    assert kept.count(ch.FAULTS) == TICKS + 1 and kept.complete
+
+
+def test_a_long_run_drops_its_copy_and_keeps_its_memory_bounded(tmp_path, monkeypatch):
+    monkeypatch.setattr(log_writer, "KEPT_MESSAGES_MAX", 2 * TICKS)
+    log_file = LogFile(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS, kept=ch.FIGURE_CHANNELS)
+    for channel, message, t in run_messages()[:-1]:
+        log_file.add(channel, encode_json(message), t, derive=True)
+    log_file.close()
+    assert log_file.kept_log() is None
+    assert runlog.load(tmp_path / "run.mcap").count(ch.CONTROL) == TICKS  # the file has it all
+
+
 @pytest.mark.parametrize("own_process", [True, False], ids=["writer process", "one core: in the run's process"])
-def test_the_writer_draws_the_figures_from_the_completed_file(tmp_path, own_process):
+def test_the_writer_draws_the_figures_the_file_gives(tmp_path, own_process):
+    """Drawn from the messages the writer kept, side by side in its process: the same PNGs as drawn
+    from the completed file, one after the other."""
     writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS, own_process=own_process,
                        draw_figures=log_process.draw_figures)
     for channel, message, t in run_messages()[:-1]:
@@ -135,7 +160,8 @@ def test_the_writer_draws_the_figures_from_the_completed_file(tmp_path, own_proc
     writer.close(figures_dir=tmp_path)
     figures = writer.wait_for_figures()
     assert sorted(os.path.basename(f) for f in figures) == sorted(plots.FIGURE_NAMES)
-    assert all(os.path.getsize(f) > 1000 for f in figures)
+    redrawn = plots.save_figures(runlog.load(tmp_path / "run.mcap", ch.FIGURE_CHANNELS), tmp_path / "redrawn")
+    assert {os.path.basename(f): open(f, "rb").read() for f in figures} == {p.name: p.read_bytes() for p in redrawn}
     assert runlog.load(tmp_path / "run.mcap").complete
 
 

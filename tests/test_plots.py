@@ -80,6 +80,23 @@ def test_the_three_figures_are_drawn_from_the_log_alone(run_dir, tmp_path):
     assert_pngs(plots.save_figures(runlog.load(run_dir), tmp_path))
 
 
+@pytest.mark.parametrize("processes", [2, 3])
+def test_figures_drawn_side_by_side_are_the_figures_drawn_one_by_one(run_dir, tmp_path, processes):
+    log = runlog.load(run_dir)
+    one_by_one = plots.save_figures(log, tmp_path / "one")
+    side_by_side = plots.save_figures(log, tmp_path / "side", processes)
+    assert [p.read_bytes() for p in side_by_side] == [p.read_bytes() for p in one_by_one]
+
+
+def test_a_drawing_process_that_fails_is_named(run_dir, tmp_path, monkeypatch):
+    def broken(log):
+        raise ValueError("no heading today")
+
+    monkeypatch.setattr(plots, "heading_figure", broken)  # the second figure: the forked process's share
+    with pytest.raises(RuntimeError, match="draw heading.png"):
+        plots.save_figures(runlog.load(run_dir), tmp_path, processes=2)
+
+
 def test_switch_times_and_mode2_spans_come_from_the_guidance_channel(run_dir):
     log = runlog.load(run_dir)
     flagged = [m["t"] for m in log.channel(ch.GUIDANCE) if m["switched"]]

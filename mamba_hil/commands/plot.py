@@ -8,6 +8,7 @@ from pathlib import Path
 
 from mcap.exceptions import McapError
 
+from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.commands.startup import check_writable_dir
 
@@ -29,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
         check_writable_dir(args.out, "the figures", "--out")
     path = runlog.log_path(args.run_dir)
     try:
-        log = runlog.load(path, plots.CHANNELS)
+        log = runlog.load(path, ch.FIGURE_CHANNELS)
     except FileNotFoundError:
         print(f"mamba-hil plot: no run log at {path}", file=sys.stderr)
         return 1

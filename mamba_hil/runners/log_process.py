@@ -1,9 +1,10 @@
 """The run log's writer process: ``python -m mamba_hil.runners.log_process PATH START_EPOCH_NS``, started by
-:class:`mamba_hil.log_writer.LogWriter`, which feeds it on its standard input.
+:class:`mamba_hil.log_writer.LogWriter`, which feeds it on its standard input and reads its reports on its
+standard output.
 
-Besides the run's files it draws the run's figures from the completed log (:mod:`mamba_hil.plots`);
-matplotlib is imported and its fonts loaded by a thread while the run goes on, so the figures cost the
-run only their drawing.
+Besides the run's files it draws the run's figures (:mod:`mamba_hil.plots`) from the messages it kept as it
+wrote them, so the file is not read back, and side by side on the machine's cores. matplotlib is imported
+and its fonts loaded by a thread while the run goes on, so the figures cost the run only their drawing.
 
 It ignores SIGINT, SIGTERM and SIGHUP: a Ctrl-C or a service stop reaches the run's process, which
 stops in order and closes the pipe; the writer then completes the files and ends.
@@ -11,12 +12,16 @@ stops in order and closes the pipe; the writer then completes the files and ends
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
+from typing import NoReturn
 
 from drivers.can_capture import FrameLog
+from mamba_hil import log_channels as ch
 from mamba_hil.log_writer import serve
+from mamba_hil.runlog import RunLog
 
 
 def _prepare_figures() -> None:
@@ -25,28 +30,35 @@ def _prepare_figures() -> None:
     plots.prepare()
 
 
-def draw_figures(run_dir: str) -> list[str]:
-    """The run's figures, drawn from its completed log into its folder."""
+def draw_figures(run_dir: str, log: RunLog | None = None, processes: int = 1) -> list[str]:
+    """The run's figures, drawn into its folder from ``log``, or else from its completed file."""
     from mamba_hil import plots, runlog  # matplotlib: only where figures are drawn
 
-    return [str(p) for p in plots.save_figures(runlog.load(run_dir, plots.CHANNELS), run_dir)]
+    if log is None:
+        log = runlog.load(run_dir, ch.FIGURE_CHANNELS)
+    return [str(p) for p in plots.save_figures(log, run_dir, processes)]
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str]) -> NoReturn:
     path, start_epoch_ns = argv
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
+    # The reports go on a descriptor of their own: nothing printed here (or by a forked drawing process)
+    # can reach the run's process as a report.
+    reply = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
     preparing = threading.Thread(target=_prepare_figures, name="prepare-figures", daemon=True)
     preparing.start()
 
-    def prepared_then_drawn(run_dir: str) -> list[str]:
-        preparing.join()
-        return draw_figures(run_dir)
+    def prepared_then_drawn(run_dir: str, log: RunLog | None) -> list[str]:
+        preparing.join()  # and no other thread runs: the drawing processes are forked
+        return draw_figures(run_dir, log, processes=len(os.sched_getaffinity(0)))
 
-    serve(path, int(start_epoch_ns), sys.stdin.buffer, sys.stdout.buffer, frame_log=FrameLog,
-          draw_figures=prepared_then_drawn)
-    return 0
+    serve(path, int(start_epoch_ns), sys.stdin.buffer, reply, frame_log=FrameLog, draw_figures=prepared_then_drawn)
+    # Every file is complete and closed, the reports are sent: end at once. The interpreter's teardown
+    # (freeing the kept messages, matplotlib's state) would keep the run's command waiting ~0.2 s.
+    os._exit(0)
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    main(sys.argv[1:])
