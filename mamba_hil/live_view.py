@@ -1,13 +1,13 @@
 """The live view: a Foxglove WebSocket server (foxglove-sdk) streaming the run's channels as they happen.
 
 The same channels as the run's MCAP: the project's own (JSON, with their JSON Schemas) and the
-Foxglove view of them (:mod:`mamba_hil.foxglove_view`). Publishing is off the control loop's path:
-:meth:`LiveView.write` only appends to a bounded queue (the oldest message is dropped when a slow
-consumer lets it fill); a thread of its own derives, encodes and hands the messages to the server,
-one at a time with a yield between them, so it never holds the interpreter long. The real-time daemon
-also tells it when its next tick is due (:meth:`LiveView.quiet_from`): the thread holds off from shortly
-before each deadline until the tick's references are out, so that no message of its own stands
-between a pose and its references.
+Foxglove view of them (:mod:`mamba_hil.foxglove_view`). The server runs in a process of its own
+(:mod:`mamba_hil.live_server`) for as long as the command: a ``--persist`` daemon's viewers stay
+connected from one run to the next. It gets the records the log writer gets, the same batches
+(:class:`mamba_hil.log_writer.LogWriter` hands each to :meth:`LiveView.send` too), so the run's process
+encodes nothing more for it, and none of its work shares the control loop's interpreter. Handing a
+batch over never blocks: what the pipe cannot take waits, up to a bound, and a batch beyond that is
+dropped and counted.
 
 The server listens on loopback unless a host is given *and* allowed (``--foxglove-any-host``): the
 stream shows the lab, so offering it on the network is an explicit decision.
@@ -16,33 +16,28 @@ stream shows the lab, so offering it on the network is an explicit decision.
 from __future__ import annotations
 
 import argparse
-import collections
+import fcntl
 import ipaddress
 import logging
-import threading
+import os
+import select
+import subprocess
+import sys
 import time
 from typing import Any
 
-import foxglove
-from foxglove import channels as fox_channels
-
-from mamba_hil import log_channels
+from mamba_hil import log_pipe
 from mamba_hil.config import ConfigError
-from mamba_hil.foxglove_view import SCHEMAS, FoxgloveView
+from mamba_hil.log_pipe import Op
 from mamba_hil.recording import encode_json
-from mamba_hil.timebase import epoch_ns
 
 LOG = logging.getLogger("mamba_hil.live_view")
 
 LOOPBACK = "127.0.0.1"
-LATCHED = (log_channels.MISSION, log_channels.STATE)  # repeated for late viewers: rare, and needed to draw
-QUEUE_LIMIT = 20_000  # messages (several seconds of a run) waiting for the publishing thread
-IDLE_S = 0.005  # the publishing thread's sleep when the queue is empty
-# A latched topic's last message goes out again this often: a viewer that subscribes late (the server
-# activates a subscription some time after announcing it, longer on a loaded machine) has it within
-# this time; the repeats are the same message, harmless to a viewer.
-LATCH_REPEAT_S = 0.5
-QUIET_BEFORE_S = 0.002  # the publishing thread holds off this long before each tick's deadline (a message takes < 1 ms)
+SERVER_MODULE = "mamba_hil.live_server"  # the server's process (python -m)
+PIPE_BYTES = 1 << 20  # the pipe's capacity: seconds of a run's records
+BACKLOG_BYTES = 1 << 20  # what waits beyond the pipe for a busy server, before batches are dropped
+CLOSE_TIMEOUT_S = 5.0  # how long close() lets the server take what waits, and end
 
 
 class EndpointError(ConfigError):
@@ -98,90 +93,88 @@ def open_from_args(args: argparse.Namespace) -> "LiveView | None":
 
 
 class LiveView:
-    """A Foxglove WebSocket server with the run's channels; an observer of :class:`RunOutputs`."""
+    """The live view's server process, from construction to :meth:`close`; it serves the command's runs
+    one after the other. Raises EndpointError if it cannot listen on ``host:port``."""
 
     def __init__(self, host: str = LOOPBACK, port: int = 8765, name: str = "mamba-hil") -> None:
-        self._context = foxglove.Context()
-        self._queue: collections.deque = collections.deque(maxlen=QUEUE_LIMIT)
-        self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context)
-        self.host, self.port = host, self._server.port
-        self._channels: dict[str, Any] = {}  # created on a topic's first message: every advertised one has data
-        self._latched: dict[str, tuple[bytes, int]] = {}
-        self._view: FoxgloveView | None = None
-        self.published = 0
-        self.errors = 0
-        self._quiet_from = float("inf")  # monotonic time from which the thread holds off (inf: never)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._publish_forever, name="foxglove-live-view", daemon=True)
-        self._thread.start()
+        self._process = subprocess.Popen([sys.executable, "-m", SERVER_MODULE, host, str(port), name],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        assert self._process.stdin is not None and self._process.stdout is not None
+        answer = self._process.stdout.readline().decode(errors="replace").strip()
+        self._process.stdout.close()
+        if not answer.isdigit():
+            self._process.stdin.close()
+            self._process.wait()
+            raise EndpointError(f"cannot listen on {host}:{port}: "
+                                f"{answer.removeprefix('error: ') or 'the server process ended'}")
+        self.host, self.port = host, int(answer)
+        self._pipe = self._process.stdin
+        self._fd = self._pipe.fileno()
+        try:
+            fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        except OSError:  # above /proc/sys/fs/pipe-max-size: the default capacity will do
+            pass
+        os.set_blocking(self._fd, False)
+        self._backlog = bytearray()
+        self.dropped = 0  # batches the server was too busy to take
+        self.errors = 0  # messages that could not be encoded
+        self.failed = False
         LOG.info("live view: Foxglove WebSocket on ws://%s:%d", host, self.port)
 
-    # ----- the producer side (the control loop's thread): O(1), never blocks -----------------
     def start_run(self, start_epoch_ns: int) -> None:
-        """A new run (time base) begins: its messages follow."""
-        self._queue.append((None, start_epoch_ns, 0.0))
+        """A new run (time base) begins: its records follow. Never dropped."""
+        self._hand_over(log_pipe.frame([(Op.START, start_epoch_ns)]), droppable=False)
 
     def write(self, channel: str, message: dict[str, Any], t: float) -> None:
-        self._queue.append((channel, message, t))
-
-    def quiet_from(self, deadline: float) -> None:
-        """The control loop's next tick is due at ``deadline`` (monotonic): publish until shortly before it,
-        then hold off until the next call (made once that tick's references are out)."""
-        self._quiet_from = deadline - QUIET_BEFORE_S
-
-    # ----- the publishing thread --------------------------------------------------------------
-    def _publish_forever(self) -> None:
-        repeat_at = time.monotonic() + LATCH_REPEAT_S
-        while not self._stop.is_set() or self._queue:
-            if time.monotonic() >= self._quiet_from and not self._stop.is_set():
-                time.sleep(IDLE_S / 10)  # a tick is due: hold off until it has sent its references
-                continue
-            if time.monotonic() >= repeat_at:
-                repeat_at += LATCH_REPEAT_S
-                for topic, (data, stamp) in list(self._latched.items()):
-                    self._channel(topic).log(data, log_time=stamp)
-            try:
-                channel, message, t = self._queue.popleft()
-            except IndexError:
-                time.sleep(IDLE_S)
-                continue
-            try:
-                self._publish(channel, message, t)
-            except Exception:  # a bad message must not end the view
-                self.errors += 1
-                if self.errors == 1:
-                    LOG.exception("live view: publishing %s failed (further failures are counted)", channel)
-            time.sleep(0)  # let the control loop's thread take the interpreter between messages
-
-    def _channel(self, topic: str):
-        channel = self._channels.get(topic)
-        if channel is None:
-            if topic in SCHEMAS:
-                channel = getattr(fox_channels, f"{SCHEMAS[topic].__name__}Channel")(topic, context=self._context)
-            else:
-                channel = foxglove.Channel(topic, schema=log_channels.SCHEMAS[topic], message_encoding="json",
-                                           context=self._context)
-            self._channels[topic] = channel
-        return channel
-
-    def _publish(self, channel: str | None, message: Any, t: float) -> None:
-        if channel is None:
-            self._view = FoxgloveView(message)
+        """One message of a command that keeps no run log (``sim``, ``mocap-bridge``)."""
+        try:
+            data = encode_json(message)
+        except (TypeError, ValueError):  # a bad message must not end the command
+            self.errors += 1
+            if self.errors == 1:
+                LOG.exception("live view: %s cannot be encoded (further failures are counted)", channel)
             return
-        view = self._view
-        if view is None:
+        self._hand_over(log_pipe.frame([(Op.RECORD, channel, data, t, True)]))
+
+    def send(self, batch: bytes) -> None:
+        """A batch of the run log's (:class:`mamba_hil.log_writer.BatchSink`)."""
+        self._hand_over(batch)
+
+    def _hand_over(self, batch: bytes, droppable: bool = True) -> None:
+        if self.failed:
             return
-        stamp = epoch_ns(view.start_epoch_ns, t)
-        data = encode_json(message)
-        self._channel(channel).log(data, log_time=stamp)
-        if channel in LATCHED:
-            self._latched[channel] = (data, stamp)
-        for topic, derived in view.derive(channel, message, t):
-            self._channel(topic).log(derived, log_time=stamp)
-        self.published += 1
+        if droppable and len(self._backlog) + len(batch) > BACKLOG_BYTES:
+            self.dropped += 1
+            if self.dropped == 1:
+                LOG.warning("live view: the server is behind; batches are dropped (further drops are counted)")
+            return
+        self._backlog += batch
+        self._drain()
+
+    def _drain(self) -> None:
+        """Write what the pipe takes now; a batch cut short is finished first next time (framing kept)."""
+        try:
+            while self._backlog:
+                del self._backlog[:os.write(self._fd, self._backlog)]
+        except BlockingIOError:
+            pass
+        except OSError:
+            self.failed = True
+            LOG.error("live view: its server process is gone (exit status %s); the run goes on without it",
+                      self._process.poll())
 
     def close(self) -> None:
-        """Publish what is queued, then stop the server."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._server.stop()
+        """Let the server take what waits (within CLOSE_TIMEOUT_S), then end it: its viewers are disconnected."""
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S
+        while self._backlog and not self.failed and time.monotonic() < deadline:
+            select.select([], [self._fd], [], max(0.0, deadline - time.monotonic()))
+            self._drain()
+        try:
+            self._pipe.close()
+        except OSError:
+            pass
+        try:
+            self._process.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()

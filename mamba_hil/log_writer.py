@@ -26,13 +26,11 @@ order and closes the log; the writer ends with it.
 
 from __future__ import annotations
 
-import enum
 import fcntl
 import logging
 import math
 import os
 import pickle
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -42,13 +40,14 @@ from typing import Any, BinaryIO, Protocol
 import orjson
 
 from mamba_hil import log_channels as ch
+from mamba_hil import log_pipe
+from mamba_hil.log_pipe import Op
 from mamba_hil.foxglove_view import SCHEMAS as FOXGLOVE_SCHEMAS
 from mamba_hil.foxglove_view import FoxgloveView
 from mamba_hil.recording import FLUSH_INTERVAL_S, CheckedChannels, RunRecorder
 from mamba_hil.runlog import RunLog
 
 LOG = logging.getLogger(__name__)
-_LENGTH = struct.Struct("<I")  # each batch on the pipe: its length, then the pickled list of operations
 PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux's default maximum): seconds of records while the writer starts
 CLOSE_TIMEOUT_S = 60.0  # how long close() waits for the writer to complete the file
 KEPT_MESSAGES_MAX = 100_000  # decoded messages kept for the figures (~80 MB; fig7's run: 12,600)
@@ -57,19 +56,17 @@ KEPT_MESSAGES_MAX = 100_000  # decoded messages kept for the figures (~80 MB; fi
 WRITER_MODULE = "mamba_hil.runners.log_process"  # the writer's entry point (python -m)
 
 
-class _Op(enum.IntEnum):
-    RECORD = 0  # (RECORD, channel, data, t, derive): one checked and encoded message
-    FLUSH = 1  # put the records so far on disk as complete chunks
-    CLOSE = 2  # (CLOSE, figures_dir): complete the file, report, then draw the run's figures (None: none)
-    CAN_LOG = 3  # (CAN_LOG, path, channel): open the CAN capture's file
-    CAN_FRAMES = 4  # (CAN_FRAMES, frames): (timestamp, id, extended, data) tuples into it
-
-
 class DrawFigures(Protocol):
     """Draws a run's figures into ``run_dir``: from ``log`` (the figures' channels, kept as the file holds
     them), or from the completed file when that is None; returns their paths."""
 
     def __call__(self, run_dir: str, log: RunLog | None) -> list[str]: ...
+
+
+class BatchSink(Protocol):
+    """Another reader of the batches (the live view): takes each at once and never blocks."""
+
+    def send(self, batch: bytes) -> None: ...
 
 
 class FrameSink(Protocol):
@@ -165,15 +162,15 @@ class _Writing:
 
     def apply(self, ops: list[tuple]) -> None:
         for op in ops:
-            if op[0] == _Op.RECORD:
+            if op[0] == Op.RECORD:
                 self.log.add(*op[1:])
-            elif op[0] == _Op.CAN_FRAMES and self.frames is not None:
+            elif op[0] == Op.CAN_FRAMES and self.frames is not None:
                 self.frames.write(op[1])
-            elif op[0] == _Op.FLUSH:
+            elif op[0] == Op.FLUSH:
                 self.log.flush()
-            elif op[0] == _Op.CAN_LOG and self.frame_log is not None:
+            elif op[0] == Op.CAN_LOG and self.frame_log is not None:
                 self.frames = self.frame_log(*op[1:])
-            elif op[0] == _Op.CLOSE:
+            elif op[0] == Op.CLOSE:
                 self.closed, self.figures_dir = True, op[1]
 
     def finish(self) -> dict[str, Any]:
@@ -201,14 +198,10 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
     writing = _Writing(path, start_epoch_ns, frame_log, ch.FIGURE_CHANNELS if draw_figures is not None else ())
     try:
         while not writing.closed:
-            header = source.read(_LENGTH.size)
-            if len(header) < _LENGTH.size:
+            ops = log_pipe.read(source)
+            if ops is None:
                 break  # the run's process ended without CLOSE (it died): keep what it sent
-            (size,) = _LENGTH.unpack(header)
-            payload = source.read(size)
-            if len(payload) < size:
-                break  # cut off mid-batch: the batch is lost, the file is still completed
-            writing.apply(pickle.loads(payload))  # noqa: S301 - our own pipe from the process that started us
+            writing.apply(ops)
     finally:
         _report(reply, writing.finish())
     if writing.figures_dir is not None and draw_figures is not None:
@@ -238,12 +231,13 @@ class LogWriter(CheckedChannels):
     every channel the file holds (the Foxglove view's too). ``view_errors`` counts the view's failures.
     A writer that died is reported once in the service log; the run goes on without a log rather than
     stop (``failed``). ``frame_log`` and ``draw_figures`` serve the in-process mode as they serve the
-    writer's process (:mod:`mamba_hil.runners.log_process` gives both).
+    writer's process (:mod:`mamba_hil.runners.log_process` gives both). ``mirror`` (the live view) is
+    handed every batch the writer gets.
     """
 
     def __init__(self, path: Path | str, start_epoch_ns: int, flush_interval_s: float = FLUSH_INTERVAL_S, *,
                  own_process: bool | None = None, frame_log: Callable[[str, str], FrameSink] | None = None,
-                 draw_figures: DrawFigures | None = None) -> None:
+                 draw_figures: DrawFigures | None = None, mirror: BatchSink | None = None) -> None:
         super().__init__()
         self.path = Path(path)
         self.start_epoch_ns = start_epoch_ns
@@ -255,6 +249,7 @@ class LogWriter(CheckedChannels):
         self._flush_interval_s = flush_interval_s
         self._last_flush = -math.inf
         self._ops: list[tuple] = []
+        self._mirror = mirror
         self._draw_figures = draw_figures
         self.own_process = own_process_by_default() if own_process is None else own_process
         self._local: _Writing | None = None
@@ -273,19 +268,19 @@ class LogWriter(CheckedChannels):
             pass
 
     def _add(self, channel: str, data: bytes, t: float, derive: bool = True) -> None:
-        self._ops.append((_Op.RECORD, channel, data, t, derive))
+        self._ops.append((Op.RECORD, channel, data, t, derive))
         self.counts[channel] += 1
 
     def open_can_log(self, path: Path | str, channel: str) -> None:
         """The writer writes the CAN frames handed over from now on into ``path``."""
         with self._lock:
-            self._ops.append((_Op.CAN_LOG, str(path), channel))
+            self._ops.append((Op.CAN_LOG, str(path), channel))
 
     def add_can_frames(self, frames: list) -> None:
         """CAN frames for the file of :meth:`open_can_log`, sent with the next batch."""
         if frames:
             with self._lock:
-                self._ops.append((_Op.CAN_FRAMES, frames))
+                self._ops.append((Op.CAN_FRAMES, frames))
 
     def flush_if_due(self, wall_now: float) -> None:
         """Hand the records so far to the writer (once a tick); ask it to put them on disk as complete
@@ -294,7 +289,7 @@ class LogWriter(CheckedChannels):
             if self._closed:
                 return
             if wall_now - self._last_flush >= self._flush_interval_s:
-                self._ops.append((_Op.FLUSH,))
+                self._ops.append((Op.FLUSH,))
                 self._last_flush = wall_now
             self._send()
 
@@ -305,7 +300,7 @@ class LogWriter(CheckedChannels):
             if self._closed:
                 return
             self._closed = True
-            self._ops.append((_Op.CLOSE, None if figures_dir is None else str(figures_dir)))
+            self._ops.append((Op.CLOSE, None if figures_dir is None else str(figures_dir)))
             self._send()
             if self._local is not None:
                 report: dict[str, Any] | None = self._local.finish()
@@ -366,14 +361,18 @@ class LogWriter(CheckedChannels):
 
     def _send(self) -> None:
         ops, self._ops = self._ops, []
-        if not ops or self.failed:
+        if not ops:
+            return
+        batch = log_pipe.frame(ops) if self._local is None or self._mirror is not None else b""
+        if self._mirror is not None:
+            self._mirror.send(batch)
+        if self.failed:
             return
         if self._local is not None:
             self._local.apply(ops)
             return
-        payload = pickle.dumps(ops, protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            self._pipe.write(_LENGTH.pack(len(payload)) + payload)
+            self._pipe.write(batch)
             self._pipe.flush()
         except (BrokenPipeError, OSError, ValueError):
             self._fail("the log writer is gone")

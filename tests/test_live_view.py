@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
+import socket
+import threading
 import time
 
 import pytest
@@ -13,8 +16,10 @@ from foxglove_ws_client import Stream, collect, connect_when_up
 from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
-from mamba_hil import live_view
+from mamba_hil import live_view, log_pipe
 from mamba_hil import log_channels as ch
+from mamba_hil.log_pipe import Op
+from mamba_hil.recording import encode_json
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.foxglove_view import HEAD_POSE, LOG, SCENE, TF
 from mamba_hil.live_view import LOOPBACK, EndpointError, parse_endpoint
@@ -165,25 +170,89 @@ def test_a_non_loopback_view_without_permission_is_a_usage_error(tmp_path):
     assert not any(tmp_path.iterdir())  # nothing ran
 
 
-def test_the_publishing_thread_holds_off_while_a_tick_is_due():
-    """Between QUIET_BEFORE_S before a deadline and the next schedule nothing is published; then the queue
-    goes out (and close() publishes whatever is left)."""
-    from mamba_hil.live_view import QUIET_BEFORE_S
+MISSION = ch.mission_message(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"))
 
+
+def mission_batch(t: float = 0.0) -> bytes:
+    return log_pipe.frame([(Op.RECORD, ch.MISSION, encode_json(MISSION), t, True)])
+
+
+def receive(view: live_view.LiveView, until, timeout_s: float = 60.0) -> Stream:
+    stream = Stream()
+    asyncio.run(asyncio.wait_for(collect(f"ws://127.0.0.1:{view.port}", stream, until), timeout_s))
+    return stream
+
+
+def mission_stamps(stream: Stream) -> set[int]:
+    return {stamp for stamp, _ in stream.messages[ch.MISSION]}
+
+
+def test_the_server_and_its_viewers_outlive_a_run():
+    """A --persist daemon's runs one after the other: one viewer, connected throughout, sees each run's
+    mission on that run's clock."""
+    first, second = 1_700_000_000 * 10**9, 1_800_000_000 * 10**9
     view = live_view.LiveView(port=0)
     try:
-        view.start_run(time.time_ns())
-        view.write(ch.MISSION, ch.mission_message(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml")), 0.0)
-        view.quiet_from(time.monotonic() + QUIET_BEFORE_S)  # a deadline right now
-        time.sleep(0.3)
-        assert view.published == 0
-        view.quiet_from(time.monotonic() + 10.0)  # the tick is done, the next one is far
-        deadline = time.monotonic() + 5.0
-        while view.published == 0 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert view.published == 1
-        view.quiet_from(time.monotonic())
-        view.write(ch.MISSION, ch.mission_message(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml")), 0.1)
+        view.start_run(first)
+        view.send(mission_batch())
+
+        def next_run_when_the_first_is_seen(stream: Stream) -> bool:
+            if mission_stamps(stream) == {first}:
+                view.start_run(second)
+                view.send(mission_batch())
+            return second in mission_stamps(stream)
+
+        stream = receive(view, next_run_when_the_first_is_seen)
     finally:
         view.close()
-    assert view.published == 2  # close publishes what is queued, due tick or not
+    assert mission_stamps(stream) == {first, second}
+    assert stream.messages[ch.MISSION][-1][1] == json.loads(encode_json(MISSION))
+
+
+@pytest.mark.timeout(120)
+def test_a_stalled_server_never_holds_up_the_run():
+    """The server's process stopped (SIGSTOP): handing batches over returns at once, what does not fit
+    in the pipe and the backlog is dropped and counted; once it runs again, the stream goes on whole
+    (a batch cut short by a full pipe was finished first)."""
+    view = live_view.LiveView(port=0)
+    timing = encode_json({"t": 0.0, "period": 0.02, "compute": 0.0001, "overruns": 0})
+    big = log_pipe.frame([(Op.RECORD, ch.LOOP_TIMING, timing, 0.0, False)] * 2000)  # ~100 kB
+    try:
+        view.start_run(time.time_ns())
+        os.kill(view._process.pid, signal.SIGSTOP)
+        try:
+            for _ in range(2 * (live_view.PIPE_BYTES + live_view.BACKLOG_BYTES) // len(big)):
+                view.send(big)
+            assert view.dropped > 0 and len(view._backlog) <= live_view.BACKLOG_BYTES
+        finally:
+            os.kill(view._process.pid, signal.SIGCONT)
+        ticking = threading.Event()
+
+        def tick() -> None:  # the run goes on: a batch a tick
+            while not ticking.wait(0.02):
+                view.send(mission_batch())
+
+        ticks = threading.Thread(target=tick)
+        ticks.start()
+        try:
+            stream = receive(view, lambda s: bool(s.messages[ch.MISSION]))
+        finally:
+            ticking.set()
+            ticks.join()
+    finally:
+        view.close()
+    assert stream.messages[ch.MISSION][0][1] == json.loads(encode_json(MISSION))
+    assert not view.failed and view._process.returncode == 0
+
+
+def test_a_taken_port_is_refused_in_one_line(tmp_path):
+    with socket.socket() as taken:
+        taken.bind((LOOPBACK, 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(EndpointError, match=f"cannot listen on 127.0.0.1:{port}: .*in use"):
+            live_view.LiveView(port=port)
+        proc = cli("demo", "--realtime", "--out", str(tmp_path), "--foxglove", str(port))
+        _, err = proc.communicate(timeout=120)
+    assert proc.returncode == ExitCode.USAGE, err
+    assert err.strip().count("\n") == 0 and "--foxglove" in err and "Traceback" not in err

@@ -122,11 +122,8 @@ class RealTimeClock:
     """Ticks on the monotonic clock: sleeps to each deadline, running ``meanwhile`` (the joint bus's
     reading: work off the tick's path) while it waits; the schedule is phase-locked to the poses."""
 
-    def __init__(self, period: float, meanwhile: Callable[[], object], busy_wait: bool = False,
-                 on_schedule: Callable[[float], object] | None = None) -> None:
-        """``on_schedule(deadline)`` hears of each next deadline (monotonic) once a tick is done."""
+    def __init__(self, period: float, meanwhile: Callable[[], object], busy_wait: bool = False) -> None:
         self.period = period
-        self._on_schedule = on_schedule
         self.spin_s = period if busy_wait else SPIN_S  # spinning all the way keeps the core's caches on the loop
         self.phase = PhaseLock(period)
         self.pose_wait_s = POSE_WAIT_FRACTION * period
@@ -151,8 +148,6 @@ class RealTimeClock:
         self.next_deadline = time.monotonic() + self.period
         self._last_start: float | None = None
         self.phase.reset()
-        if self._on_schedule is not None:
-            self._on_schedule(self.next_deadline)
 
     def on_pose(self, arrival: float) -> None:
         """A pose arrived at ``arrival`` (monotonic) and has just been handled."""
@@ -183,8 +178,6 @@ class RealTimeClock:
         if self.next_deadline < time.monotonic():  # missed whole periods: do not try to catch up
             self.next_deadline = time.monotonic() + self.period
             self.phase.reset()
-        if self._on_schedule is not None:
-            self._on_schedule(self.next_deadline)
 
     def overran(self, tick: Tick, compute: float) -> bool:
         return tick.late > OVERRUN_FRACTION * self.period or compute > self.period
@@ -204,8 +197,7 @@ class _Daemon:
         self.link = link
         self.mocap = None
         self.core: DaemonCore | None = None
-        self.clock = RealTimeClock(1.0 / mission.scenario.control.rate_hz, joint_bus.poll, options.busy_wait,
-                                   on_schedule=None if live_view is None else live_view.quiet_from)
+        self.clock = RealTimeClock(1.0 / mission.scenario.control.rate_hz, joint_bus.poll, options.busy_wait)
         self.signals = 0
         self.exit_requested = False
         self.arm_requested = asyncio.Event()
@@ -250,11 +242,12 @@ class _Daemon:
     async def run_once(self, in_thread_finish: bool) -> DaemonResult:
         self.arm_requested.clear()  # an arm sent during the previous run's finish does not count twice
         base = self.clock.start_run()
-        observers = tuple(o for o in (self.live_view, self.notifier, TelemetryFeed(self.link)) if o is not None)
+        observers = tuple(o for o in (self.notifier, TelemetryFeed(self.link)) if o is not None)
         if self.live_view is not None:
             self.live_view.start_run(base.start_epoch_ns)
         core = self.core = DaemonCore.in_new_run_folder(self.mission, self.runs_dir, self.joint_bus, base,
-                                                        telemetry=self.link, observers=observers)
+                                                        telemetry=self.link, observers=observers,
+                                                        live_view=self.live_view)
         self.signals = 0
         wall0, cpu0 = time.monotonic(), time.process_time()
         if self.options.gc_freeze:
@@ -265,8 +258,6 @@ class _Daemon:
             await drive(core, self.clock)
         finally:
             wall, cpu = time.monotonic() - wall0, time.process_time() - cpu0
-            if self.live_view is not None:  # no tick is due until the next schedule starts
-                self.live_view.quiet_from(math.inf)
             extra = {}
             if capture is not None:  # saved while zero references keep going out
                 saving = asyncio.ensure_future(capture.finish(f"{core.run_dir.name}.qtm"))

@@ -167,8 +167,7 @@ async def field_run(
     sim_bus.clock = daemon_bus.clock = lambda: start_s + clock.t
     if live_view is not None:
         live_view.start_run(base.start_epoch_ns)
-    core = DaemonCore.in_new_run_folder(mission, runs_dir, joint_bus, base,
-                                        observers=() if live_view is None else (live_view,))
+    core = DaemonCore.in_new_run_folder(mission, runs_dir, joint_bus, base, live_view=live_view)
     truth = RunSummary.for_mission(mission, core.loop.guidance.path)
     progress_every = int(1.0 / clock.period)
 

@@ -18,7 +18,7 @@ from mamba_hil import run_folder
 from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from drivers.can_capture import FrameLog
-from mamba_hil.log_writer import LogWriter
+from mamba_hil.log_writer import BatchSink, LogWriter
 from mamba_hil.runners import log_process
 from mamba_hil.run_outputs import HeldOutputs, Observer, RunOutputs
 from mamba_vocabulary import FaultKind
@@ -79,6 +79,7 @@ class DaemonCore:
         time_base: TimeBase,
         telemetry: Telemetry | None = None,
         observers: Sequence[Observer] = (),
+        live_view: BatchSink | None = None,
     ) -> None:
         self.mission = mission
         self.run_dir = Path(run_dir)
@@ -87,8 +88,9 @@ class DaemonCore:
         self.clock = time_base.clock  # the run's control time, s from its start
         self.telemetry = telemetry
         self.recorder = LogWriter(self.run_dir / "run.mcap", start_epoch_ns=time_base.start_epoch_ns,
-                                  frame_log=FrameLog, draw_figures=log_process.draw_figures)  # (these two: on one core)
-        self.outputs = RunOutputs(self.recorder, observers)  # the recorder, the service log, the live view
+                                  frame_log=FrameLog, draw_figures=log_process.draw_figures,  # (these two: on one core)
+                                  mirror=live_view)  # the live view gets the log's records as the writer does
+        self.outputs = RunOutputs(self.recorder, observers)  # the recorder, the service log, the observers
         self.outputs.write(ch.MISSION, ch.mission_message(mission), self.clock())
         # can.log on the MCAP's clock (Unix time, the run's start + t): an in-process bus hands its frames to
         # the log writer's process, any other bus is read by a capture thread of this process
@@ -110,11 +112,12 @@ class DaemonCore:
 
     @classmethod
     def in_new_run_folder(cls, mission: Mission, runs_dir: Path, bus, time_base: TimeBase,
-                          telemetry: Telemetry | None = None, observers: Sequence[Observer] = ()) -> "DaemonCore":
+                          telemetry: Telemetry | None = None, observers: Sequence[Observer] = (),
+                          live_view: BatchSink | None = None) -> "DaemonCore":
         """A run folder under ``runs_dir`` with the run's configuration, and the core that logs into it."""
         run_dir = run_folder.create(runs_dir, mission.name)
         run_folder.write_config(run_dir, mission)
-        return cls(mission, run_dir, bus, time_base, telemetry, observers)
+        return cls(mission, run_dir, bus, time_base, telemetry, observers, live_view)
 
     # ----- inputs ----------------------------------------------------------------------------
     def on_pose(self, sample: PoseSample, source: str = "qtm") -> None:

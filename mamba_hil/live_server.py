@@ -1,0 +1,145 @@
+"""The live view's process: ``python -m mamba_hil.live_server HOST PORT NAME``, started by
+:class:`mamba_hil.live_view.LiveView`.
+
+A Foxglove WebSocket server (foxglove-sdk) with the run's channels, fed on its standard input with the
+batches of :mod:`mamba_hil.log_pipe`, the records the log writer gets: each goes out as it is (the
+project's channels, JSON with their JSON Schemas) and with its Foxglove view (:mod:`mamba_hil.foxglove_view`).
+Runs come and go (``Op.START``); the server stays, and so do its viewers. Its first line on standard
+output is the port it listens on, or ``error: ...``; it serves until its standard input ends (the command
+closed it, or died).
+
+It ignores SIGINT, SIGTERM and SIGHUP: a Ctrl-C or a service stop reaches the command, which stops in
+order and closes the pipe.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from typing import Any, BinaryIO
+
+import foxglove
+import orjson
+from foxglove import channels as fox_channels
+
+from mamba_hil import log_channels, log_pipe, service_log
+from mamba_hil.foxglove_view import SCHEMAS, FoxgloveView
+from mamba_hil.log_pipe import Op
+from mamba_hil.timebase import epoch_ns
+
+LOG = logging.getLogger("mamba_hil.live_view")
+
+LATCHED = (log_channels.MISSION, log_channels.STATE)  # repeated for late viewers: rare, and needed to draw
+# A latched topic's last message goes out again this often: a viewer that subscribes late (the server
+# activates a subscription some time after announcing it, longer on a loaded machine) has it within
+# this time; the repeats are the same message, harmless to a viewer.
+LATCH_REPEAT_S = 0.5
+
+
+class LiveServer:
+    """The Foxglove server and its channels, created on a topic's first message (every advertised topic
+    has data)."""
+
+    def __init__(self, host: str, port: int, name: str) -> None:
+        self._context = foxglove.Context()
+        self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context)
+        self.port = self._server.port
+        self._channels: dict[str, Any] = {}
+        self._latched: dict[str, tuple[bytes, int]] = {}
+        self._view: FoxgloveView | None = None
+        self.published = 0
+        self.errors = 0
+
+    def apply(self, ops: list[tuple]) -> None:
+        """Publish a batch's records; the other operations (the files') are the log writer's."""
+        for op in ops:
+            if op[0] == Op.START:
+                self._view = FoxgloveView(op[1])
+            elif op[0] == Op.RECORD:
+                try:
+                    self._publish(*op[1:])
+                except Exception:  # a bad record must not end the view
+                    self.errors += 1
+                    if self.errors == 1:
+                        LOG.exception("live view: publishing %s failed (further failures are counted)", op[1])
+
+    def repeat_latched(self) -> None:
+        for topic, (data, stamp) in self._latched.items():
+            self._channel(topic).log(data, log_time=stamp)
+
+    def stop(self) -> None:
+        self._server.stop()
+
+    def _channel(self, topic: str):
+        channel = self._channels.get(topic)
+        if channel is None:
+            if topic in SCHEMAS:
+                channel = getattr(fox_channels, f"{SCHEMAS[topic].__name__}Channel")(topic, context=self._context)
+            else:
+                channel = foxglove.Channel(topic, schema=log_channels.SCHEMAS[topic], message_encoding="json",
+                                           context=self._context)
+            self._channels[topic] = channel
+        return channel
+
+    def _publish(self, channel: str, data: bytes, t: float, derive: bool) -> None:
+        view = self._view
+        if view is None:  # records before any run's start: no time base to stamp them with
+            return
+        stamp = epoch_ns(view.start_epoch_ns, t)
+        self._channel(channel).log(data, log_time=stamp)
+        if channel in LATCHED:
+            self._latched[channel] = (data, stamp)
+        if derive:
+            for topic, derived in view.derive(channel, orjson.loads(data), t):
+                self._channel(topic).log(derived, log_time=stamp)
+        self.published += 1
+
+
+def serve(server: LiveServer, source: BinaryIO) -> None:
+    """Publish the batches read from ``source`` until it ends; repeat the latched topics meanwhile."""
+    batches: queue.SimpleQueue[list[tuple] | None] = queue.SimpleQueue()
+
+    def read_all() -> None:
+        while (ops := log_pipe.read(source)) is not None:
+            batches.put(ops)
+        batches.put(None)
+
+    threading.Thread(target=read_all, name="live-view-reader", daemon=True).start()
+    repeat_at = time.monotonic() + LATCH_REPEAT_S
+    while True:
+        try:
+            ops = batches.get(timeout=max(0.0, repeat_at - time.monotonic()))
+        except queue.Empty:
+            ops = []
+        if ops is None:
+            return
+        server.apply(ops)
+        if time.monotonic() >= repeat_at:
+            server.repeat_latched()
+            repeat_at = time.monotonic() + LATCH_REPEAT_S
+
+
+def main(argv: list[str]) -> int:
+    host, port, name = argv
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    service_log.setup("warning")
+    try:
+        server = LiveServer(host, int(port), name)
+    except RuntimeError as exc:  # foxglove's "Failed to bind port: ..."
+        print(f"error: {str(exc).removeprefix('FoxgloveError: ')}", flush=True)
+        return 2
+    print(server.port, flush=True)
+    try:
+        serve(server, sys.stdin.buffer)
+    finally:
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
