@@ -15,6 +15,7 @@ order and closes the pipe.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import signal
 import sys
@@ -128,6 +129,9 @@ def main(argv: list[str]) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     service_log.setup("warning")
+    # The view runs only on CPU time nobody else wants: never in the control loop's way (the loop's
+    # process leaves most of a core idle; a view that falls behind has batches dropped, counted).
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     try:
         server = LiveServer(host, int(port), name)
     except RuntimeError as exc:  # foxglove's "Failed to bind port: ..."

@@ -192,6 +192,7 @@ def test_the_server_and_its_viewers_outlive_a_run():
     mission on that run's clock."""
     first, second = 1_700_000_000 * 10**9, 1_800_000_000 * 10**9
     view = live_view.LiveView(port=0)
+    assert os.sched_getscheduler(view._process.pid) == os.SCHED_IDLE  # never in the control loop's way
     try:
         view.start_run(first)
         view.send(mission_batch())
