@@ -23,6 +23,7 @@ import os
 import select
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
 
@@ -116,6 +117,7 @@ class LiveView:
             pass
         os.set_blocking(self._fd, False)
         self._backlog = bytearray()
+        self._lock = threading.Lock()
         self.dropped = 0  # batches the server was too busy to take
         self.errors = 0  # messages that could not be encoded
         self.failed = False
@@ -141,15 +143,16 @@ class LiveView:
         self._hand_over(batch)
 
     def _hand_over(self, batch: bytes, droppable: bool = True) -> None:
-        if self.failed:
-            return
-        if droppable and len(self._backlog) + len(batch) > BACKLOG_BYTES:
-            self.dropped += 1
-            if self.dropped == 1:
-                LOG.warning("live view: the server is behind; batches are dropped (further drops are counted)")
-            return
-        self._backlog += batch
-        self._drain()
+        with self._lock:  # a --persist daemon's run is finished by a worker thread while the loop goes on
+            if self.failed:
+                return
+            if droppable and len(self._backlog) + len(batch) > BACKLOG_BYTES:
+                self.dropped += 1
+                if self.dropped == 1:
+                    LOG.warning("live view: the server is behind; batches are dropped (further drops are counted)")
+                return
+            self._backlog += batch
+            self._drain()
 
     def _drain(self) -> None:
         """Write what the pipe takes now; a batch cut short is finished first next time (framing kept)."""
@@ -166,9 +169,10 @@ class LiveView:
     def close(self) -> None:
         """Let the server take what waits (within CLOSE_TIMEOUT_S), then end it: its viewers are disconnected."""
         deadline = time.monotonic() + CLOSE_TIMEOUT_S
-        while self._backlog and not self.failed and time.monotonic() < deadline:
-            select.select([], [self._fd], [], max(0.0, deadline - time.monotonic()))
-            self._drain()
+        with self._lock:
+            while self._backlog and not self.failed and time.monotonic() < deadline:
+                select.select([], [self._fd], [], max(0.0, deadline - time.monotonic()))
+                self._drain()
         try:
             self._pipe.close()
         except OSError:
