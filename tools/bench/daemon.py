@@ -4,6 +4,7 @@
     python3 tools/bench/daemon.py lockstep [--scenario FILE] [--repeat N] [--profile OUT]
     python3 tools/bench/daemon.py realtime --bus inprocess [--seconds S] [--repeat N]
                                            [--rt-priority P] [--no-gc-freeze] [--busy-wait] [--foxglove]
+                                           [--foxglove-pairs] [--idle-viewer]
     tools/vcan-run -- python3 tools/bench/daemon.py realtime --bus vcan   # sim and run, two processes
 
 ``--baseline-ref REF`` runs the same benchmark on the code of commit REF too, alternating with this
@@ -87,11 +88,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def foxglove_viewer(port: int, stop) -> dict:
+def foxglove_viewer(port: int, stop, idle: bool = False) -> dict:
     """A viewer on the live view: subscribes to every channel the server advertises and counts what comes
-    (the Foxglove WebSocket protocol, websockets package). Runs until ``stop`` is set."""
+    (the Foxglove WebSocket protocol, websockets package). Runs until ``stop`` is set. ``idle``: under
+    SCHED_IDLE, standing in for a Foxglove on another machine (the operator's laptop), whose decoding
+    then takes no CPU time from the daemon."""
     import websockets
     import websockets.sync.client as ws_client
+
+    if idle:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
 
     counts = {"messages": 0, "bytes": 0}
     deadline = time.monotonic() + 30
@@ -124,7 +130,8 @@ def foxglove_viewer(port: int, stop) -> dict:
     return counts
 
 
-def realtime_once(scenario: Path, bus: str, seconds: float, run_options: list[str], foxglove: bool = False) -> dict:
+def realtime_once(scenario: Path, bus: str, seconds: float, run_options: list[str], foxglove: bool = False,
+                  idle_viewer: bool = False) -> dict:
     import threading
 
     cli = [sys.executable, "-m", "mamba_hil.cli"]
@@ -137,7 +144,7 @@ def realtime_once(scenario: Path, bus: str, seconds: float, run_options: list[st
             view_port = free_port()
             args += ["--foxglove", str(view_port)]
             stop = threading.Event()
-            watcher = threading.Thread(target=lambda: viewer.update(foxglove_viewer(view_port, stop)))
+            watcher = threading.Thread(target=lambda: viewer.update(foxglove_viewer(view_port, stop, idle_viewer)))
         if bus == "vcan":
             sim = subprocess.Popen([*cli, "sim", "--config", str(scenario), "--qtm-port", port],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -174,10 +181,11 @@ def child_main(argv: list[str]) -> int:
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--profile", type=Path, default=None)
     p.add_argument("--foxglove", action="store_true")
+    p.add_argument("--idle-viewer", action="store_true")
     a, run_options = p.parse_known_args(argv)
     sys.path.insert(0, os.getcwd())
     figures = (lockstep_once(a.scenario, a.profile) if a.kind == "lockstep"
-               else realtime_once(a.scenario, a.bus, a.seconds, run_options, a.foxglove))
+               else realtime_once(a.scenario, a.bus, a.seconds, run_options, a.foxglove, a.idle_viewer))
     print(json.dumps(figures))
     return 0
 
@@ -227,13 +235,19 @@ def main() -> int:
     p.add_argument("--busy-wait", action="store_true", help="realtime: spin between ticks (this tree)")
     p.add_argument("--foxglove", action="store_true",
                    help="realtime: the live view on, with a viewer subscribed to every channel (this tree)")
+    p.add_argument("--foxglove-pairs", action="store_true",
+                   help="realtime: this tree alternately without and with the live view (its cost)")
+    p.add_argument("--idle-viewer", action="store_true",
+                   help="realtime: the viewer under SCHED_IDLE (a Foxglove on another machine)")
     a = p.parse_args()
     scenario = (a.scenario or ROOT / "config" / "scenarios" / SCENARIOS[a.kind]).resolve()
     common = ["--scenario", str(scenario), "--bus", a.bus, "--seconds", str(a.seconds)]
     own = [*(["--rt-priority", str(a.rt_priority)] if a.rt_priority is not None else []),
            *(["--no-gc-freeze"] if a.no_gc_freeze else []), *(["--busy-wait"] if a.busy_wait else []),
-           *(["--foxglove"] if a.foxglove else [])]
+           *(["--foxglove"] if a.foxglove else []), *(["--idle-viewer"] if a.idle_viewer else [])]
     trees = [("this tree", ROOT, Path(sys.executable), own)]
+    if a.foxglove_pairs:
+        trees = [("this tree", ROOT, Path(sys.executable), own), ("this tree", ROOT, Path(sys.executable), [*own, "--foxglove"])]
     if a.baseline_ref is not None:
         tree, python = baseline_tree(a.baseline_ref, a.baseline_dir)
         trees.insert(0, (a.baseline_ref, tree, python, []))
