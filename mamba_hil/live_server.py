@@ -39,6 +39,9 @@ LATCHED = (log_channels.MISSION, log_channels.STATE)  # repeated for late viewer
 # activates a subscription some time after announcing it, longer on a loaded machine) has it within
 # this time; the repeats are the same message, harmless to a viewer.
 LATCH_REPEAT_S = 0.5
+# Once its input ends the server waits this long before it closes: the viewers get the last messages (the
+# run's end), which its sockets may still hold.
+CLOSE_GRACE_S = 0.5
 
 
 class LiveServer:
@@ -140,6 +143,7 @@ def main(argv: list[str]) -> int:
     print(server.port, flush=True)
     try:
         serve(server, sys.stdin.buffer)
+        time.sleep(CLOSE_GRACE_S)
     finally:
         server.stop()
     return 0

@@ -389,7 +389,8 @@ def test_zenohs_default_for_a_reset_multicast_section_is_on(users):
     with pytest.raises(ConfigError, match="multicast scouting"):
         check(extra=extra)
     before = _own_inet_sockets()
-    link = ZenohLink(check(**protected(users, extra=extra)))
+    # a free port: the default 7447 is the daemon tests' (another worker's daemon may hold it)
+    link = ZenohLink(check(**protected(users, extra=extra, listen=["tcp/127.0.0.1:0"])))
     try:
         opened = [v for k, v in _own_inet_sockets().items() if k not in before]
     finally:
