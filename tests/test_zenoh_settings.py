@@ -11,9 +11,13 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+from run_support import DAEMON_PROCESSES
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -357,6 +361,7 @@ def _address(hex_address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
     return ipaddress.ip_address(words)
 
 
+@DAEMON_PROCESSES  # the default endpoint is the daemon tests' fixed 7447: on their worker, one at a time
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc")
 def test_a_default_session_binds_nothing_but_loopback():
     before = _own_inet_sockets()
@@ -381,19 +386,35 @@ def test_the_lab_snippets_in_docs_zenoh_md_are_valid_lab_files(tmp_path):
         check_lab(load_lab(path), path)
 
 
+def multicast_scouting_sockets(users: str) -> list[tuple[str, str, str]]:
+    """The IP sockets a protected session opens whose extra resets scouting/multicast."""
+    before = _own_inet_sockets()
+    # a free port: the default 7447 is the daemon tests' (another worker's daemon may hold it)
+    link = ZenohLink(check(**protected(users, extra=MULTICAST_RESET, listen=["tcp/127.0.0.1:0"])))
+    try:
+        return [v for k, v in _own_inet_sockets().items() if k not in before]
+    finally:
+        link.close()
+
+
+MULTICAST_RESET = {"scouting/multicast": {"ttl": 1}}
+SCOUTING_PROBE = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+                  "from test_zenoh_settings import multicast_scouting_sockets as probe; "
+                  "print(json.dumps(probe(sys.argv[1])))")
+
+
 @pytest.mark.skipif(not Path("/proc/net/udp").exists(), reason="needs Linux /proc")
 def test_zenohs_default_for_a_reset_multicast_section_is_on(users):
     """Why null counts as 'on': a session whose extra resets scouting/multicast binds zenoh's
-    multicast scouting socket (224.0.0.224); the check refuses that config without protection."""
-    extra = {"scouting/multicast": {"ttl": 1}}
+    multicast scouting socket (224.0.0.224); the check refuses that config without protection. The
+    session runs in a network namespace of its own (loopback only): its scouting reaches no real interface."""
     with pytest.raises(ConfigError, match="multicast scouting"):
-        check(extra=extra)
-    before = _own_inet_sockets()
-    # a free port: the default 7447 is the daemon tests' (another worker's daemon may hold it)
-    link = ZenohLink(check(**protected(users, extra=extra, listen=["tcp/127.0.0.1:0"])))
-    try:
-        opened = [v for k, v in _own_inet_sockets().items() if k not in before]
-    finally:
-        link.close()
+        check(extra=MULTICAST_RESET)
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("needs root and unshare(1): multicast scouting is kept off real interfaces in a namespace")
+    proc = subprocess.run(["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$0" -c "$1" "$2"',
+                           sys.executable, SCOUTING_PROBE, users], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    opened = json.loads(proc.stdout.strip().splitlines()[-1])
     assert any(proto == "udp" and _address(address) == ipaddress.ip_address("224.0.0.224")
                for proto, address, _ in opened), opened
