@@ -27,7 +27,7 @@ import threading
 import time
 from typing import Any
 
-from mamba_hil import log_pipe
+from mamba_hil import log_pipe, rt_process
 from mamba_hil.config import ConfigError
 from mamba_hil.log_pipe import Op
 from mamba_hil.recording import encode_json
@@ -100,6 +100,7 @@ class LiveView:
     def __init__(self, host: str = LOOPBACK, port: int = 8765, name: str = "mamba-hil") -> None:
         self._process = subprocess.Popen([sys.executable, "-m", SERVER_MODULE, host, str(port), name],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        rt_process.place_helper(self._process.pid)
         assert self._process.stdin is not None and self._process.stdout is not None
         answer = self._process.stdout.readline().decode(errors="replace").strip()
         self._process.stdout.close()

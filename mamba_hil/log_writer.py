@@ -40,7 +40,7 @@ from typing import Any, BinaryIO, Protocol
 import orjson
 
 from mamba_hil import log_channels as ch
-from mamba_hil import log_pipe
+from mamba_hil import log_pipe, rt_process
 from mamba_hil.log_pipe import Op
 from mamba_hil.foxglove_view import SCHEMAS as FOXGLOVE_SCHEMAS
 from mamba_hil.foxglove_view import FoxgloveView
@@ -219,8 +219,9 @@ def _report(reply: BinaryIO, report: dict[str, Any]) -> None:
 def own_process_by_default() -> bool:
     """Whether the log writer gets a process of its own: with two cores or more. On one core (a small
     board, tools/vcan-run's user-mode Linux guest) a second process would only take turns with the
-    control loop, at the cost of a process switch a tick, so the log is written in the run's process."""
-    return len(os.sched_getaffinity(0)) >= 2
+    control loop, at the cost of a process switch a tick, so the log is written in the run's process.
+    A process pinned to the CPU reserved for its loop has the others for its helpers."""
+    return len(os.sched_getaffinity(0)) >= 2 or rt_process.helper_cpus() is not None
 
 
 class LogWriter(CheckedChannels):
@@ -260,6 +261,7 @@ class LogWriter(CheckedChannels):
         self._process = subprocess.Popen(
             [sys.executable, "-m", WRITER_MODULE, str(self.path), str(start_epoch_ns)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        rt_process.place_helper(self._process.pid)
         assert self._process.stdin is not None and self._process.stdout is not None
         self._pipe, self._reply = self._process.stdin, self._process.stdout
         try:

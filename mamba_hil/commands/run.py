@@ -7,7 +7,7 @@ import asyncio
 import logging
 from pathlib import Path
 
-from mamba_hil import live_view, service_log
+from mamba_hil import live_view, rt_process, service_log
 from mamba_hil.arguments import integer
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
 from mamba_hil.commands.startup import (
@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--busy-wait", action="store_true",
                    help="spin between ticks instead of sleeping: lower latency and jitter (the loop's code stays in "
                         "the core's caches) for one core kept busy")
+    p.add_argument("--loop-cpu", type=integer(0, 4095), default=None, metavar="CPU",
+                   help="keep this process (the control loop and the drivers) on this CPU and its helper processes "
+                        "(the log writer, the live view) on the others")
     live_view.add_arguments(p)
     service_log.add_arguments(p)
     p.set_defaults(func=run)
@@ -104,7 +107,12 @@ def run(args: argparse.Namespace) -> int:
         control = mission.scenario.control.model_copy(update={"auto_start": False})
         mission = mission.with_scenario(mission.scenario.model_copy(update={"control": control}))
     options = RealTimeOptions(gc_freeze=not args.no_gc_freeze, fifo_priority=args.rt_priority,
-                              busy_wait=args.busy_wait)
+                              busy_wait=args.busy_wait, loop_cpu=args.loop_cpu)
+    if args.loop_cpu is not None:  # before any helper process starts
+        try:
+            rt_process.reserve_cpu_for_loop(args.loop_cpu)
+        except ValueError as exc:
+            raise StartupError(f"--loop-cpu: {exc}") from None
     view = live_view.open_from_args(args)
     try:
         result = asyncio.run(run_with_sim(mission, args.runs_dir, args.persist, options, view) if args.with_sim

@@ -59,6 +59,7 @@ class RealTimeOptions:
     gc_freeze: bool = True  # gc.freeze() when a run starts
     fifo_priority: int | None = None  # SCHED_FIFO priority of the event loop's thread (None: SCHED_OTHER)
     busy_wait: bool = False  # spin through the whole wait for a deadline (one core kept busy) instead of sleeping
+    loop_cpu: int | None = None  # the CPU reserved for the loop's process (rt_process.reserve_cpu_for_loop), if any
 
 
 @dataclass
@@ -268,6 +269,7 @@ class _Daemon:
                 "late_poses": {"waits": self.clock.pose_waits, "caught": self.clock.late_poses},
                 "process": {"wall_s": round(wall, 3), "cpu_s": round(cpu, 3), "cpu_fraction": round(cpu / wall, 4),
                             "gc_freeze": self.options.gc_freeze, "busy_wait": self.options.busy_wait,
+                            "loop_cpu": self.options.loop_cpu,
                             "scheduler": "fifo" if os.sched_getscheduler(0) == os.SCHED_FIFO else "other"},
             }
 

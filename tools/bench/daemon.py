@@ -4,7 +4,7 @@
     python3 tools/bench/daemon.py lockstep [--scenario FILE] [--repeat N] [--profile OUT]
     python3 tools/bench/daemon.py realtime --bus inprocess [--seconds S] [--repeat N]
                                            [--rt-priority P] [--no-gc-freeze] [--busy-wait] [--foxglove]
-                                           [--foxglove-pairs] [--idle-viewer]
+                                           [--foxglove-pairs] [--idle-viewer] [--loop-cpu CPU]
     tools/vcan-run -- python3 tools/bench/daemon.py realtime --bus vcan   # sim and run, two processes
 
 ``--baseline-ref REF`` runs the same benchmark on the code of commit REF too, alternating with this
@@ -88,16 +88,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def foxglove_viewer(port: int, stop, idle: bool = False) -> dict:
+def foxglove_viewer(port: int, stop, idle: bool = False, avoid_cpu: int | None = None) -> dict:
     """A viewer on the live view: subscribes to every channel the server advertises and counts what comes
     (the Foxglove WebSocket protocol, websockets package). Runs until ``stop`` is set. ``idle``: under
     SCHED_IDLE, standing in for a Foxglove on another machine (the operator's laptop), whose decoding
-    then takes no CPU time from the daemon."""
+    then takes no CPU time from the daemon; ``avoid_cpu``: never on that CPU (the loop's)."""
     import websockets
     import websockets.sync.client as ws_client
 
     if idle:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # this thread only
+    if avoid_cpu is not None:
+        os.sched_setaffinity(0, os.sched_getaffinity(0) - {avoid_cpu})  # this thread only
 
     counts = {"messages": 0, "bytes": 0}
     deadline = time.monotonic() + 30
@@ -144,7 +146,8 @@ def realtime_once(scenario: Path, bus: str, seconds: float, run_options: list[st
             view_port = free_port()
             args += ["--foxglove", str(view_port)]
             stop = threading.Event()
-            watcher = threading.Thread(target=lambda: viewer.update(foxglove_viewer(view_port, stop, idle_viewer)))
+            avoid = int(run_options[run_options.index("--loop-cpu") + 1]) if "--loop-cpu" in run_options else None
+            watcher = threading.Thread(target=lambda: viewer.update(foxglove_viewer(view_port, stop, idle_viewer, avoid)))
         if bus == "vcan":
             sim = subprocess.Popen([*cli, "sim", "--config", str(scenario), "--qtm-port", port],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -239,12 +242,15 @@ def main() -> int:
                    help="realtime: this tree alternately without and with the live view (its cost)")
     p.add_argument("--idle-viewer", action="store_true",
                    help="realtime: the viewer under SCHED_IDLE (a Foxglove on another machine)")
+    p.add_argument("--loop-cpu", type=int, default=None,
+                   help="realtime: mamba-hil run --loop-cpu CPU (this tree); the viewer stays off that CPU")
     a = p.parse_args()
     scenario = (a.scenario or ROOT / "config" / "scenarios" / SCENARIOS[a.kind]).resolve()
     common = ["--scenario", str(scenario), "--bus", a.bus, "--seconds", str(a.seconds)]
     own = [*(["--rt-priority", str(a.rt_priority)] if a.rt_priority is not None else []),
            *(["--no-gc-freeze"] if a.no_gc_freeze else []), *(["--busy-wait"] if a.busy_wait else []),
-           *(["--foxglove"] if a.foxglove else []), *(["--idle-viewer"] if a.idle_viewer else [])]
+           *(["--foxglove"] if a.foxglove else []), *(["--idle-viewer"] if a.idle_viewer else []),
+           *(["--loop-cpu", str(a.loop_cpu)] if a.loop_cpu is not None else [])]
     trees = [("this tree", ROOT, Path(sys.executable), own)]
     if a.foxglove_pairs:
         trees = [("this tree", ROOT, Path(sys.executable), own), ("this tree", ROOT, Path(sys.executable), [*own, "--foxglove"])]
