@@ -43,9 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--busy-wait", action="store_true",
                    help="spin between ticks instead of sleeping: lower latency and jitter (the loop's code stays in "
                         "the core's caches) for one core kept busy")
-    p.add_argument("--loop-cpu", type=integer(0, 4095), default=None, metavar="CPU",
-                   help="keep this process (the control loop and the drivers) on this CPU and its helper processes "
-                        "(the log writer, the live view) on the others")
+    p.add_argument("--loop-cpu", type=integer(0, 4095), metavar="CPU",
+                   help="keep the control loop on this CPU, its log writer and live view on the others")
     live_view.add_arguments(p)
     service_log.add_arguments(p)
     p.set_defaults(func=run)
