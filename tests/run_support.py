@@ -15,9 +15,9 @@ from mamba_hil import runlog
 
 STARTUP_TIMEOUT_S = 120.0
 # The daemon and the simulator listen on fixed ports unless a test moves them (zenoh on
-# tcp/127.0.0.1:7447, so that ctl finds the daemon; the QTM emulator on 22223): the test files that
-# start them as processes share one pytest-xdist worker (pyproject.toml: --dist loadgroup), so that
-# no two of their tests run at once.
+# tcp/127.0.0.1:7447, so that ctl finds the daemon; the QTM emulator on 22223, its discovery on UDP
+# 22226): the test files that start them share one pytest-xdist worker (pyproject.toml: --dist
+# loadgroup), so that no two of their tests run at once.
 DAEMON_PROCESSES = pytest.mark.xdist_group("daemon-processes")
 # The lab scenarios that conftest.py's session fixture ``lab_runs`` runs once; the tests that read those runs
 # share one worker, so that it is run once, not once per worker.

@@ -9,7 +9,10 @@ import uuid
 import can
 
 from mamba_hil.config import CONFIG_DIR, load_mission
+from run_support import DAEMON_PROCESSES
 from sim_plant.realtime import run_sim
+
+pytestmark = DAEMON_PROCESSES  # the sim's QTM discovery binds the fixed UDP port 22226
 
 
 def test_an_embedded_sim_leaves_the_signals_to_its_host():
