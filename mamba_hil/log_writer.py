@@ -64,7 +64,10 @@ class DrawFigures(Protocol):
 
 
 class BatchSink(Protocol):
-    """Another reader of the batches (the live view): takes each at once and never blocks."""
+    """Another reader of the batches (the live view), told of each run's start: takes each at once and
+    never blocks."""
+
+    def start_run(self, start_epoch_ns: int) -> None: ...
 
     def send(self, batch: bytes) -> None: ...
 
@@ -233,7 +236,7 @@ class LogWriter(CheckedChannels):
     A writer that died is reported once in the service log; the run goes on without a log rather than
     stop (``failed``). ``frame_log`` and ``draw_figures`` serve the in-process mode as they serve the
     writer's process (:mod:`mamba_hil.runners.log_process` gives both). ``mirror`` (the live view) is
-    handed every batch the writer gets.
+    told of the run's start, then handed every batch the writer gets.
     """
 
     def __init__(self, path: Path | str, start_epoch_ns: int, flush_interval_s: float = FLUSH_INTERVAL_S, *,
@@ -251,6 +254,8 @@ class LogWriter(CheckedChannels):
         self._last_flush = -math.inf
         self._ops: list[tuple] = []
         self._mirror = mirror
+        if mirror is not None:
+            mirror.start_run(start_epoch_ns)
         self._draw_figures = draw_figures
         self.own_process = own_process_by_default() if own_process is None else own_process
         self._local: _Writing | None = None

@@ -4,6 +4,7 @@ writer never stopping the run."""
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import signal
@@ -16,7 +17,8 @@ import pytest
 from mcap.reader import make_reader
 
 from mamba_hil import log_channels as ch
-from mamba_hil import log_writer, plots, runlog
+from mamba_hil import log_pipe, log_writer, plots, runlog
+from mamba_hil.log_pipe import Op
 from mamba_hil.log_writer import LogFile, LogWriter
 from mamba_hil.runners import log_process
 from mamba_hil.recording import CheckedChannels, encode_json
@@ -116,6 +118,34 @@ def test_a_dead_writer_is_reported_and_never_stops_the_run(tmp_path, caplog):
     writer.close()  # no exception: the run goes on without its log
     assert writer.failed
     assert sum("log writer" in r.getMessage() for r in caplog.records) == 1
+
+
+class _Mirror:
+    """A live view's side of LogWriter: what it was told, in order."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def start_run(self, start_epoch_ns: int) -> None:
+        self.calls.append(("start", start_epoch_ns))
+
+    def send(self, batch: bytes) -> None:
+        self.calls.append(("batch", log_pipe.read(io.BytesIO(batch))))
+
+
+@pytest.mark.parametrize("own_process", [True, False], ids=["writer process", "one core: in the run's process"])
+def test_the_mirror_hears_of_the_run_start_first_then_gets_every_batch(tmp_path, own_process):
+    mirror = _Mirror()
+    writer = LogWriter(tmp_path / "run.mcap", LOCKSTEP_START_EPOCH_NS, own_process=own_process, mirror=mirror)
+    for channel, message, t in run_messages()[:-1]:
+        writer.write(channel, message, t)
+        if channel == ch.LOOP_TIMING:
+            writer.flush_if_due(t)
+    writer.close()
+    assert mirror.calls[0] == ("start", LOCKSTEP_START_EPOCH_NS)
+    mirrored = [op for kind, ops in mirror.calls[1:] for op in ops if kind == "batch" and op[0] == Op.RECORD]
+    assert [(op[1], op[2]) for op in mirrored] == [(topic, data) for topic, _, data in records(tmp_path / "run.mcap")
+                                                   if topic in ch.CHANNELS]
 
 
 def test_records_are_encoded_as_the_recorder_encodes_them(tmp_path):

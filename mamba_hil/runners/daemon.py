@@ -244,8 +244,6 @@ class _Daemon:
         self.arm_requested.clear()  # an arm sent during the previous run's finish does not count twice
         base = self.clock.start_run()
         observers = tuple(o for o in (self.notifier, TelemetryFeed(self.link)) if o is not None)
-        if self.live_view is not None:
-            self.live_view.start_run(base.start_epoch_ns)
         core = self.core = DaemonCore.in_new_run_folder(self.mission, self.runs_dir, self.joint_bus, base,
                                                         telemetry=self.link, observers=observers,
                                                         live_view=self.live_view)

@@ -165,8 +165,6 @@ async def field_run(
     start_s = base.start_epoch_ns * 1e-9
     # Frames stamped with the log's Unix time of the simulated moment: the capture writes them unchanged.
     sim_bus.clock = daemon_bus.clock = lambda: start_s + clock.t
-    if live_view is not None:
-        live_view.start_run(base.start_epoch_ns)
     core = DaemonCore.in_new_run_folder(mission, runs_dir, joint_bus, base, live_view=live_view)
     truth = RunSummary.for_mission(mission, core.loop.guidance.path)
     progress_every = int(1.0 / clock.period)
