@@ -55,7 +55,6 @@ class LiveServer:
         self._channels: dict[str, Any] = {}
         self._latched: dict[str, tuple[bytes, int]] = {}
         self._view: FoxgloveView | None = None
-        self.published = 0
         self.errors = 0
 
     def apply(self, ops: list[tuple]) -> None:
@@ -100,7 +99,6 @@ class LiveServer:
         if derive:
             for topic, derived in view.derive(channel, orjson.loads(data), t):
                 self._channel(topic).log(derived, log_time=stamp)
-        self.published += 1
 
 
 def serve(server: LiveServer, source: BinaryIO) -> None:

@@ -156,8 +156,8 @@ class _Writing:
     """What the writer does with the operations, in its own process (:func:`serve`) or in the run's."""
 
     def __init__(self, path: str, start_epoch_ns: int, frame_log: Callable[[str, str], FrameSink] | None,
-                 kept: Collection[str]) -> None:
-        self.log = LogFile(path, start_epoch_ns, kept)
+                 draws_figures: bool) -> None:
+        self.log = LogFile(path, start_epoch_ns, ch.FIGURE_CHANNELS if draws_figures else ())
         self.frame_log = frame_log
         self.frames: FrameSink | None = None
         self.closed = False
@@ -198,7 +198,7 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
     complete the file and send the report to ``reply``. ``frame_log(path, channel)`` opens the CAN
     capture's file when the run hands its frames over; ``draw_figures`` draws the run's figures when
     CLOSE asks for them, and a second report says how that went."""
-    writing = _Writing(path, start_epoch_ns, frame_log, ch.FIGURE_CHANNELS if draw_figures is not None else ())
+    writing = _Writing(path, start_epoch_ns, frame_log, draw_figures is not None)
     try:
         while not writing.closed:
             ops = log_pipe.read(source)
@@ -260,8 +260,7 @@ class LogWriter(CheckedChannels):
         self.own_process = own_process_by_default() if own_process is None else own_process
         self._local: _Writing | None = None
         if not self.own_process:
-            self._local = _Writing(str(self.path), start_epoch_ns, frame_log,
-                                   ch.FIGURE_CHANNELS if draw_figures is not None else ())
+            self._local = _Writing(str(self.path), start_epoch_ns, frame_log, draw_figures is not None)
             return
         self._process = subprocess.Popen(
             [sys.executable, "-m", WRITER_MODULE, str(self.path), str(start_epoch_ns)],
