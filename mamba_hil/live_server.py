@@ -106,9 +106,11 @@ def serve(server: LiveServer, source: BinaryIO) -> None:
     batches: queue.SimpleQueue[list[tuple] | None] = queue.SimpleQueue()
 
     def read_all() -> None:
-        while (ops := log_pipe.read(source)) is not None:
-            batches.put(ops)
-        batches.put(None)
+        try:
+            while (ops := log_pipe.read(source)) is not None:
+                batches.put(ops)
+        finally:  # the end of the input, or a batch that does not decode: the server ends either way
+            batches.put(None)
 
     threading.Thread(target=read_all, name="live-view-reader", daemon=True).start()
     repeat_at = time.monotonic() + LATCH_REPEAT_S

@@ -8,6 +8,7 @@ import json
 import os
 import signal
 import socket
+import struct
 import threading
 import time
 
@@ -257,3 +258,15 @@ def test_a_taken_port_is_refused_in_one_line(tmp_path):
         _, err = proc.communicate(timeout=120)
     assert proc.returncode == ExitCode.USAGE, err
     assert err.strip().count("\n") == 0 and "--foxglove" in err and "Traceback" not in err
+
+
+def test_an_undecodable_batch_ends_the_server_and_the_run_goes_on_without_it():
+    view = live_view.LiveView(port=0)
+    try:
+        view.send(struct.pack("<I", 7) + b"garbage")  # framed, but no pickle
+        view._process.wait(timeout=30)  # it ends instead of waiting for input forever
+        for _ in range(3):
+            view.send(mission_batch())  # never raises
+        assert view.failed
+    finally:
+        view.close()
