@@ -110,6 +110,9 @@ def serve(server: LiveServer, source: BinaryIO) -> None:
             while (ops := log_pipe.read(source)) is not None:
                 batches.put(ops)
         finally:  # the end of the input, or a batch that does not decode: the server ends either way
+            # The command is ending: what is left goes out at normal priority, or a busy machine could starve
+            # the publishing (main) thread past the command's wait. (The pid names that thread on Linux.)
+            os.sched_setscheduler(os.getpid(), os.SCHED_OTHER, os.sched_param(0))
             batches.put(None)
 
     threading.Thread(target=read_all, name="live-view-reader", daemon=True).start()

@@ -228,6 +228,9 @@ def test_a_stalled_server_never_holds_up_the_run():
             assert view.dropped > 0 and len(view._backlog) <= live_view.BACKLOG_BYTES
         finally:
             os.kill(view._process.pid, signal.SIGCONT)
+        # What is under test is the hand-over, not the priority: on a machine the rest of the suite keeps busy
+        # a SCHED_IDLE server would get no CPU to catch up on the 2 MB it was sent.
+        os.sched_setscheduler(view._process.pid, os.SCHED_OTHER, os.sched_param(0))
         ticking = threading.Event()
 
         def tick() -> None:  # the run goes on: a batch a tick
