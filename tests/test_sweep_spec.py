@@ -42,7 +42,7 @@ def test_the_issue_example_expands_to_its_product(tmp_path):
     }
     spec = load_spec(write_spec(tmp_path, axes))
     assert spec.size() == 3 * 4 * 2 * 20 * 10
-    points = spec.points()
+    points = list(spec.points())
     assert len(points) == spec.size() and len({p.key for p in points}) == len(points)
     assert points[0].params == {"guidance.r_m_margin": 0.5, "guidance.mode1.k_tran": 0.01, "obstacles.0.center": [8.0, 0.0],
                                 "sim.current_m_s": points[0].params["sim.current_m_s"], "seed": 0}
@@ -154,7 +154,7 @@ def test_range_is_pythons(start, stop, step):
 def test_random_is_seeded_and_within_bounds(low, span, n, seed):
     high = [lo + s for lo, s in zip(low, span)]
     values = expand_values({"random": {"low": low, "high": high, "n": n, "seed": seed}}, 2)
-    assert len(values) == n and values == expand_values({"random": {"low": low, "high": high, "n": n, "seed": seed}}, 2)
+    assert len(values) == n and list(values) == list(expand_values({"random": {"low": low, "high": high, "n": n, "seed": seed}}, 2))
     assert all(lo <= v <= hi for point in values for v, lo, hi in zip(point, low, high))
 
 
