@@ -14,7 +14,7 @@ import yaml
 from mamba_hil.cli import main
 from mamba_hil.config import CONFIG_DIR, ConfigError, ScenarioConfig
 from mamba_hil.config.loader import validate
-from mamba_hil.sweep.engine import MAX_BATCH, SweepError, chunks, run_sweep
+from mamba_hil.sweep.engine import MAX_BATCH, SweepError, chunks, run_sweep, task_size
 from mamba_hil.sweep.plots import FIGURES
 from mamba_hil.sweep.points import point_mission, runner_function
 from mamba_hil.sweep.results import RESULTS_FILE
@@ -46,7 +46,7 @@ def test_one_row_per_point_with_params_and_metrics(swept):
     folder, out, rows = swept
     spec = load_spec(folder / "spec.yaml")
     assert [r["point_key"] for r in rows] == [p.key for p in spec.points()]
-    for row, point in zip(rows, spec.points()):
+    for row, point in zip(rows, spec.points(), strict=True):
         assert {k: row[k] for k in AXES} == point.params
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) == 2 and all(r["guidance.r_m_margin"] == 1.5 for r in ok)
@@ -64,7 +64,7 @@ def test_a_point_the_config_loader_refuses_is_a_failed_row(swept):
     assert len(failed) == 2 and all(r["guidance.r_m_margin"] == -1.0 for r in failed)
     spec = load_spec(folder / "spec.yaml")
     with pytest.raises(ConfigError) as refused:  # the loader's own words for the bad point
-        validate(ScenarioConfig, spec.scenario_data(spec.points()[2]), spec.path)
+        validate(ScenarioConfig, spec.scenario_data(spec.point(2)), spec.path)
     assert refused.value.field == "guidance.r_m_margin"
     assert all(r["error"].startswith(f"ConfigError: {refused.value}") for r in failed)
     assert all(r["r_s_violated"] is None and r["summary_json"] is None for r in failed)
@@ -115,7 +115,7 @@ def test_dynamic_points_run_as_one_batch_each_with_the_summary_of_its_single_com
 ])
 def test_points_are_chunked_into_tasks_in_order(runner, points, workers, batch, sizes):
     todo = [Point(i, {}, str(i)) for i in range(points)]
-    tasks = chunks(todo, runner, workers, batch)
+    tasks = list(chunks(iter(todo), task_size(points, runner, workers, batch)))
     assert [len(t) for t in tasks] == sizes and [p for t in tasks for p in t] == todo
 
 

@@ -13,7 +13,9 @@ from mamba_vocabulary import ExitCode
 
 RUN_DOC = """Run every point of a sweep spec (docs/sweep.md) and write DIR/results.parquet (one row per point)
 and DIR/spec.yaml (the resolved spec). `mamba-hil sweep plot DIR --x AXIS --y AXIS` draws its figures.
-Exit status: 0 when every point ran (whatever its outcome column says), 1 (fault) when some point failed to run."""
+Exit status: 0 when every point ran (whatever its outcome column says), 1 (fault) when some point failed to run,
+2 when the sweep cannot start (a bad spec, a scheduler that does not answer, a folder in use), 130 on Ctrl-C
+(the finished points are kept: --resume continues)."""
 
 
 def _positive(text: str) -> int:
@@ -23,8 +25,23 @@ def _positive(text: str) -> int:
     return value
 
 
+def _dashboard(text: str) -> str | None:
+    return None if text.lower() in ("off", "none", "") else text
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not 0 < value < 1e7:
+        raise argparse.ArgumentTypeError(f"must be above 0 s and below 10^7 s, got {text}")
+    return value
+
+
 def _run_parser() -> argparse.ArgumentParser:
-    from mamba_hil.sweep.spec import MAX_POINTS
+    from mamba_hil.sweep.cluster import DEFAULT_DASHBOARD
+    from mamba_hil.sweep.spec import MAX_POINTS, MAX_POINTS_CONFIRMED
 
     p = argparse.ArgumentParser(prog="mamba-hil sweep", description=RUN_DOC)
     p.add_argument("spec", type=Path, metavar="SPEC", help="the sweep spec YAML")
@@ -32,7 +49,13 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", help="an existing dask scheduler (tcp://host:8786); default: a local cluster")
     p.add_argument("--workers", type=_positive, metavar="N", help="local cluster workers (default: one per core)")
     p.add_argument("--resume", action="store_true", help="keep the points already in DIR/results.parquet, run the rest")
-    p.add_argument("--yes", action="store_true", help="run a spec larger than the point limit")
+    p.add_argument("--yes", action="store_true",
+                   help=f"run a spec of more than {MAX_POINTS} points (at most {MAX_POINTS_CONFIRMED} even so)")
+    p.add_argument("--dashboard", type=_dashboard, default=DEFAULT_DASHBOARD, metavar="ADDRESS|off",
+                   help=f"where the local cluster serves the dask dashboard (default {DEFAULT_DASHBOARD}; "
+                        "its link is printed); off: none")
+    p.add_argument("--wait-workers", type=_seconds, metavar="S",
+                   help="give up after S seconds when the scheduler has no worker (default: wait, showing the count)")
     p.add_argument("--batch", type=integer(1, MAX_POINTS), metavar="N",
                    help="dynamic points run together on one plant per task (default: about 4 tasks per worker, at most 100)")
     return p
@@ -59,20 +82,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.argv[:1] == ["plot"]:
         return plot(_plot_parser().parse_args(args.argv[1:]))
-    return sweep(_run_parser().parse_args(args.argv))
+    try:
+        return sweep(_run_parser().parse_args(args.argv))
+    except KeyboardInterrupt:  # before the sweep began (its imports, the spec)
+        print("mamba-hil sweep: interrupted before any point ran", file=sys.stderr)
+        return ExitCode.INTERRUPTED
 
 
 def sweep(a: argparse.Namespace) -> int:
-    from mamba_hil.sweep.engine import SweepError, run_sweep
+    from mamba_hil.sweep.engine import SweepError, SweepInterrupted, run_sweep
     from mamba_hil.sweep.spec import load_spec
 
     spec = load_spec(a.spec, allow_huge=a.yes)  # a ConfigError is the CLI's one-line config error
     check_writable_dir(a.out, "the sweep results", "--out")
     try:
-        report = run_sweep(spec, a.out, scheduler=a.scheduler, workers=a.workers, resume=a.resume, batch=a.batch)
+        report = run_sweep(spec, a.out, scheduler=a.scheduler, workers=a.workers, resume=a.resume, batch=a.batch,
+                           dashboard=a.dashboard, wait_workers_s=a.wait_workers)
     except SweepError as exc:
         print(f"mamba-hil sweep: {exc}", file=sys.stderr)
         return ExitCode.USAGE
+    except SweepInterrupted as exc:
+        print(f"mamba-hil sweep: interrupted: {exc}", file=sys.stderr)
+        return ExitCode.INTERRUPTED
     print(f"{report.ran} points run ({report.failed} failed), {report.skipped} kept from before, "
           f"in {report.wall_s:.1f} s -> {a.out / 'results.parquet'}")
     return ExitCode.FAULT if report.failed else ExitCode.OK

@@ -1,47 +1,99 @@
 """The sweep's figures from results.parquet alone: min-clearance and r_s-violation maps over two axes
 (the other axes aggregated: the worst clearance, the fraction violated) and the final cross-track
-distribution. Agg figures, no pyplot state (like :mod:`mamba_hil.plots`)."""
+distribution. Agg figures, no pyplot state (like :mod:`mamba_hil.plots`).
+
+The table is read a row group at a time, only the columns drawn (:func:`mamba_hil.sweep.results.read_columns`,
+which bounds every read), and aggregated as it is read: a map of at most :data:`MAX_MAP_VALUES` values
+per axis, the histogram's values as float arrays. Anything a sweep would not have written is a
+ValueError of one line."""
 
 from __future__ import annotations
 
-from collections import defaultdict
+import math
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 from matplotlib.figure import Figure
 
-from mamba_hil.sweep.results import read_results
+from mamba_hil.sweep.results import RESULTS_FILE, ResultsFileError, open_table, read_columns
 
 FIGURES = ("min_clearance.png", "violations.png", "final_cross_track.png")
+MAX_MAP_VALUES = 400  # distinct values along one axis of a map (a cell each)
 _DPI = 110
+_METRICS = {"status": pa.types.is_string, "min_clearance_min_m": pa.types.is_floating,
+            "r_s_violated": pa.types.is_boolean, "final_cross_track_mean_m": pa.types.is_floating}
 
 
-def _scalar_axis(table: pa.Table, name: str) -> None:
-    if name not in table.column_names:
-        raise ValueError(f"no axis {name!r} in the results (axes: {', '.join(axis_names(table))})")
-    if not (pa.types.is_integer(table.schema.field(name).type) or pa.types.is_floating(table.schema.field(name).type)):
-        raise ValueError(f"axis {name!r} is a vector: map over a scalar axis")
-
-
-def axis_names(table: pa.Table) -> list[str]:
-    names = table.column_names
+def axis_names(table: pa.Schema) -> list[str]:
+    names = table.names
+    if "point_index" not in names or "status" not in names or names.index("point_index") > names.index("status"):
+        return []
     return names[names.index("point_index") + 1:names.index("status")]
 
 
-def _grid(rows: list[dict], x: str, y: str, value, reduce) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    groups: dict[tuple, list] = defaultdict(list)
-    for r in rows:
-        groups[(r[x], r[y])].append(value(r))
-    xs, ys = sorted({k[0] for k in groups}), sorted({k[1] for k in groups})
-    z = np.full((len(ys), len(xs)), np.nan)
-    for (a, b), vals in groups.items():
-        z[ys.index(b), xs.index(a)] = reduce(vals)
-    return np.asarray(xs, float), np.asarray(ys, float), z
+def _check_columns(out: Path, x: str, y: str) -> None:
+    path = Path(out) / RESULTS_FILE
+    schema = open_table(path, "not a sweep's results table").schema_arrow
+    for name in (x, y):
+        if name not in axis_names(schema):
+            raise ValueError(f"no axis {name!r} in the results (axes: {', '.join(axis_names(schema)) or 'none'})")
+        kind = schema.field(name).type
+        if not (pa.types.is_integer(kind) or pa.types.is_floating(kind)):
+            raise ValueError(f"axis {name!r} is a vector: map over a scalar axis")
+    for name, is_kind in _METRICS.items():
+        if name not in schema.names or not is_kind(schema.field(name).type):
+            raise ResultsFileError(f"{path}: no column {name!r} of a sweep's type: not a sweep's results table")
 
 
-def _clearance(row: dict) -> float:
-    return np.nan if row["min_clearance_min_m"] is None else row["min_clearance_min_m"]
+class _Maps:
+    """The per-cell aggregates over the rows seen so far."""
+
+    def __init__(self, x: str, y: str) -> None:
+        self.x, self.y = x, y
+        self.cells: dict[tuple[float, float], list[float]] = {}  # (x, y) -> [worst clearance, violated, points]
+        self.xs: set[float] = set()
+        self.ys: set[float] = set()
+        self.cross_track: list[np.ndarray] = []
+        self.points = 0
+
+    def add(self, group: pa.Table) -> None:
+        ok = group.filter(pc.equal(group.column("status"), "ok"))
+        if not ok.num_rows:
+            return
+        xs, ys = (ok.column(c).to_numpy(zero_copy_only=False).astype(float) for c in (self.x, self.y))
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(ys))):
+            raise ValueError(f"an axis value of an ok row is missing or not finite: not a sweep's results table")
+        clearance = ok.column("min_clearance_min_m").to_numpy(zero_copy_only=False).astype(float)
+        violated = ok.column("r_s_violated").fill_null(False).to_numpy(zero_copy_only=False).astype(float)
+        for a, b, c, v in zip(xs.tolist(), ys.tolist(), clearance.tolist(), violated.tolist()):
+            cell = self.cells.get((a, b))
+            if cell is None:
+                self.xs.add(a)
+                self.ys.add(b)
+                for name, seen in ((self.x, self.xs), (self.y, self.ys)):
+                    if len(seen) > MAX_MAP_VALUES:
+                        raise ValueError(f"axis {name!r} has more than {MAX_MAP_VALUES} values: too many cells to map "
+                                         "(map over coarser axes)")
+                cell = self.cells[(a, b)] = [math.inf, 0.0, 0.0]
+            if math.isfinite(c):
+                cell[0] = min(cell[0], c)
+            cell[1] += v
+            cell[2] += 1
+        track = ok.column("final_cross_track_mean_m").to_numpy(zero_copy_only=False).astype(float)
+        self.cross_track.append(track[np.isfinite(track)])
+        self.points += ok.num_rows
+
+    def grids(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        xs, ys = sorted(self.xs), sorted(self.ys)
+        col, row = {v: i for i, v in enumerate(xs)}, {v: i for i, v in enumerate(ys)}
+        clearance, fraction = np.full((len(ys), len(xs)), np.nan), np.full((len(ys), len(xs)), np.nan)
+        for (a, b), (worst, violated, n) in self.cells.items():
+            clearance[row[b], col[a]] = worst if math.isfinite(worst) else np.nan
+            fraction[row[b], col[a]] = violated / n
+        return np.asarray(xs), np.asarray(ys), clearance, fraction
 
 
 def _map(xs, ys, z, x: str, y: str, title: str, label: str, cmap: str, vmin=None, vmax=None) -> Figure:
@@ -57,28 +109,35 @@ def _map(xs, ys, z, x: str, y: str, title: str, label: str, cmap: str, vmin=None
 
 def save_sweep_figures(out: Path | str, x: str, y: str, figures_dir: Path | str | None = None) -> list[Path]:
     """Draw the three figures of the sweep in ``out`` (into ``figures_dir``, default ``out``)."""
-    table = read_results(Path(out))
-    for name in (x, y):
-        _scalar_axis(table, name)
-    rows = [r for r in table.to_pylist() if r["status"] == "ok"]
-    if not rows:
+    _check_columns(Path(out), x, y)
+    maps = _Maps(x, y)
+    for group in read_columns(Path(out), list(dict.fromkeys([x, y, *_METRICS]))):
+        maps.add(group)
+    if not maps.points:
         raise ValueError("no point finished ok: nothing to draw")
     dest = Path(figures_dir or out)
     dest.mkdir(parents=True, exist_ok=True)
-    xs, ys, clearance = _grid(rows, x, y, _clearance, np.min)
-    worst = float(np.nanmax(np.abs(clearance), initial=0.0)) or 1.0
+    with warnings.catch_warnings(), np.errstate(all="ignore"):  # axis values near a float's limits: matplotlib's error, not numpy's warnings
+        warnings.simplefilter("ignore")
+        return _draw(maps, x, y, dest)
+
+
+def _draw(maps: _Maps, x: str, y: str, dest: Path) -> list[Path]:
+    xs, ys, clearance, fraction = maps.grids()
+    worst = float(np.nanmax(np.abs(clearance), initial=0.0)) if np.isfinite(clearance).any() else 0.0
+    worst = worst or 1.0
     figs = [
         _map(xs, ys, clearance, x, y, "worst clearance to r_s over the other axes", "min clearance [m]",
              "RdBu", -worst, worst),
-        _map(*_grid(rows, x, y, lambda r: float(r["r_s_violated"]), np.mean), x, y,
-             "r_s violated (fraction of points)", "fraction violated", "Reds", 0.0, 1.0),
+        _map(xs, ys, fraction, x, y, "r_s violated (fraction of points)", "fraction violated", "Reds", 0.0, 1.0),
     ]
+    track = np.concatenate(maps.cross_track)
     hist = Figure(figsize=(6.4, 4.0))
     ax = hist.add_subplot()
-    ax.hist([r["final_cross_track_mean_m"] for r in rows], bins=min(50, max(5, len(rows) // 4)))
+    ax.hist(track, bins=min(50, max(5, len(track) // 4)))
     ax.set_xlabel("final cross-track (mean over the last gait cycle) [m]")
     ax.set_ylabel("points")
-    ax.set_title(f"final cross-track over {len(rows)} points")
+    ax.set_title(f"final cross-track over {len(track)} points")
     figs.append(hist)
     paths = []
     for name, fig in zip(FIGURES, figs):

@@ -22,19 +22,21 @@ from mamba_hil.config.loader import validate
 from mamba_hil.sweep.spec import Runner
 
 
-def _lockstep(mission: Mission) -> dict:
+def _lockstep(mission: Mission, scratch: str | None = None) -> dict:
+    """The field run in a temporary run folder; inside ``scratch`` when given (the local sweep's own, which
+    it removes at its end: a worker killed mid-point cannot remove its folder itself)."""
     from mamba_hil.runners.lockstep import field_run
 
-    with tempfile.TemporaryDirectory(prefix="mamba-hil-sweep-") as runs:
+    with tempfile.TemporaryDirectory(prefix="mamba-hil-sweep-", dir=scratch) as runs:
         return asyncio.run(field_run(mission, Path(runs))).summary
 
 
-def runner_function(runner: Runner):
+def runner_function(runner: Runner, scratch: str | None = None):
     """The summary function of ``runner``: the single commands' own for kinematic and dynamic."""
     from mamba_hil.commands.preview import PREVIEWS
 
     if runner is Runner.LOCKSTEP:
-        return _lockstep
+        return functools.partial(_lockstep, scratch=scratch)
     return PREVIEWS[runner.value][1]
 
 
@@ -77,21 +79,23 @@ def failed_row(exc: BaseException) -> dict[str, Any]:
     return {"status": "failed", "error": f"{type(exc).__name__}: {exc}{where}"}
 
 
-def run_point(runner: str, base: str, spec_path: str, data: dict) -> dict[str, Any]:
+def run_point(runner: str, base: str, spec_path: str, data: dict, scratch: str | None = None) -> dict[str, Any]:
     """One point, never raising: status ok with the summary columns, or failed with the error text."""
     start = time.perf_counter()
     try:
         mission = point_mission(Path(base), Path(spec_path), data)
-        row = {"status": "ok", "error": None, **summary_row(runner_function(Runner(runner))(mission))}
+        row = {"status": "ok", "error": None, **summary_row(runner_function(Runner(runner), scratch)(mission))}
     except Exception as exc:  # a failed point is a row, never the end of the sweep
         row = failed_row(exc)
     return {**row, "wall_time_s": time.perf_counter() - start, "batch_size": 1}
 
 
-def run_points(runner: str, base: str, spec_path: str, points: list[dict]) -> list[dict[str, Any]]:
-    """The rows of several points (one dask task) in their order, never raising; ``dynamic`` in batches."""
+def run_points(runner: str, base: str, spec_path: str, points: list[dict],
+               scratch: str | None = None) -> list[dict[str, Any]]:
+    """The rows of several points (one dask task) in their order, never raising; ``dynamic`` in batches.
+    ``scratch``: the folder for lockstep run folders (None: the worker's temporary directory)."""
     if Runner(runner) is not Runner.DYNAMIC:
-        return [run_point(runner, base, spec_path, data) for data in points]
+        return [run_point(runner, base, spec_path, data, scratch) for data in points]
     from mamba_hil.runners.dynamic import batch_key
 
     rows: list[dict[str, Any]] = [{}] * len(points)
