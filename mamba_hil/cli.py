@@ -12,6 +12,7 @@ import sys
 from mamba_hil import __version__
 from mamba_hil.commands.startup import StartupError
 from mamba_hil.config import ConfigError
+from mamba_hil.visible_text import visible
 from mamba_vocabulary import ExitCode
 
 # Each command -> the module that registers it (register(subparsers); its parser sets func(args) -> exit
@@ -80,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mamba-hil {args.command}: config error: {exc}", file=sys.stderr)
         return ExitCode.USAGE
     except StartupError as exc:  # a missing interface, a port in use, an unwritable folder ...
-        print(f"mamba-hil {args.command}: {exc}", file=sys.stderr)
+        print(f"mamba-hil {args.command}: {visible(str(exc))}", file=sys.stderr)
         return ExitCode.USAGE
     except KeyboardInterrupt:
         return ExitCode.INTERRUPTED

@@ -4,6 +4,10 @@ Under systemd (``JOURNAL_STREAM`` set and naming this process's stderr) the jour
 itself, so a line carries no time of its own; it starts with the syslog priority (``<4>`` ...), which
 journald reads as the entry's level. On a terminal a line starts with the local time.
 
+A message shows as one line whatever it holds: a control character in it (a newline or an ANSI escape
+from a name, a peer's reply, an exception's text) is written as its escape (:mod:`mamba_hil.visible_text`),
+so no message forges another line or recolours the terminal; only a traceback spans lines.
+
 A message repeated by a reconnecting driver (QTM unreachable, every ``reconnect_s``) is let through
 with a growing interval (:class:`RepeatBackoff`), with the number of repeats it held back.
 """
@@ -14,6 +18,8 @@ import argparse
 import logging
 import os
 import sys
+
+from mamba_hil.visible_text import visible
 
 LEVELS = ("debug", "info", "warning", "error")
 # Loggers whose repeated messages are thinned out (a driver retrying a connection forever).
@@ -39,7 +45,15 @@ def under_journald(stream=None) -> bool:
     return (st.st_dev, st.st_ino) == (int(device), int(inode))
 
 
-class JournalFormatter(logging.Formatter):
+class VisibleFormatter(logging.Formatter):
+    """A formatter whose line (logger name, message) shows every control character as its escape; the
+    traceback of ``exc_info`` follows on lines of its own."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        return visible(super().formatMessage(record))
+
+
+class JournalFormatter(VisibleFormatter):
     """``<priority>logger: message``: no timestamp (journald adds its own), the level as syslog priority."""
 
     def format(self, record: logging.LogRecord) -> str:
@@ -85,7 +99,7 @@ def setup(level: str = "info") -> None:
     if under_journald():
         handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        handler.setFormatter(VisibleFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
     for old in list(root.handlers):
         root.removeHandler(old)

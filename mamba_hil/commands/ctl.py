@@ -27,6 +27,7 @@ import uuid
 
 from mamba_hil.commands.zenoh_session import check_lab
 from mamba_hil.config import load_lab, load_mission
+from mamba_hil.visible_text import visible
 from mamba_vocabulary import Command, ExitCode
 
 REPLY_TIMEOUT_S = 5.0
@@ -45,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _say(text: str) -> None:
-    print(f"mamba-hil ctl: {text}", file=sys.stderr)
+    """One line on stderr; the daemon's reason comes over the network, so its control characters are escaped."""
+    print(f"mamba-hil ctl: {visible(text)}", file=sys.stderr)
 
 
 def _wait(predicate, timeout_s: float) -> bool:

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mamba_hil.visible_text import visible
+
 
 class ConfigError(ValueError):
     """An invalid configuration: names the file and the field path.
 
-    ``str(err)`` is always one line: ``<file>: <field.path>: <what is wrong>``.
+    ``str(err)`` is always one line: ``<file>: <field.path>: <what is wrong>``, with any control
+    character of the file's name, a key or the message written as its escape.
     """
 
     def __init__(self, file: Path | str, field: str, message: str, more: int = 0) -> None:
@@ -19,4 +22,4 @@ class ConfigError(ValueError):
         text = f"{self.file}: {field or '<top level>'}: {self.message}"
         if more:
             text += f" (and {more} more error{'s' if more > 1 else ''})"
-        super().__init__(text)
+        super().__init__(visible(text))

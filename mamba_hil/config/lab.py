@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from mamba_hil.config.base import MAX_ITEMS, AngleDeg, FilePath, Name, StrictModel, TimeoutS, bounded, text, vec3
+from mamba_hil.config.base import MAX_ITEMS, AngleDeg, FilePath, Name, StrictModel, TimeoutS, bounded, line, text, vec3
 
 
 class CanBusSpec(StrictModel):
@@ -26,10 +26,10 @@ class QtmTransform(StrictModel):
 class QtmSpec(StrictModel):
     """Where QTM is and how the daemon streams from it (``lab.qtm``)."""
 
-    host: text(253) = "127.0.0.1"  # a DNS name is at most 253 characters
+    host: line(253) = "127.0.0.1"  # a DNS name is at most 253 characters
     port: int = Field(default=22223, ge=1, le=65535)
     body: Name = "mamba_head"
-    version: text(16) = "1.25"
+    version: line(16) = "1.25"
     stream_rate_hz: bounded(0.1, 1000.0) = 10.0  # rate of poses into the guidance (the lab used 10 Hz)
     components: Literal["6deuler", "6d"] = "6deuler"
     # tcp: frames on the command connection; udp: StreamFrames ... UDP:<port> to a socket the driver owns
@@ -103,7 +103,7 @@ class ZenohTls(StrictModel):
         return self != ZenohTls()
 
 
-Endpoint = text(1024)
+Endpoint = line(1024)
 _KEY_PREFIX = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*")
 
 
