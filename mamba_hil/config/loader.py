@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar, get_args
 
 import yaml
 from pydantic import BaseModel, ValidationError
@@ -76,16 +77,47 @@ def read_yaml(path: Path) -> dict:
     return data
 
 
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The models a field's type holds (through Optional, unions, lists, dicts and Annotated)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for arg in get_args(annotation) for m in _models_in(arg)]
+
+
+def keys_at(model: type[BaseModel], loc: tuple[object, ...]) -> list[str]:
+    """The keys the schema allows in the mapping at ``loc`` (an error's location, the key itself excluded)."""
+    models = [model]
+    for part in loc:
+        if isinstance(part, int):  # a list index: the item's models are the list's
+            continue
+        fields = [m.model_fields[part] for m in models if part in m.model_fields]
+        if fields:
+            models = [m for f in fields for m in _models_in(f.annotation)]
+        else:  # a union member pydantic names, or a dict's key: the models stay
+            models = [m for m in models if m.__name__ == part] or models
+    return sorted({key for m in models for key in m.model_fields})
+
+
+def unknown_key_message(model: type[BaseModel], loc: tuple[object, ...]) -> str:
+    """``unknown key`` with the closest key the schema allows there (difflib's ratio, at least 0.5)."""
+    key = str(loc[-1])
+    keys = keys_at(model, loc[:-1])
+    same_letters = [k for k in keys if k.lower() == key.lower()]
+    closest = same_letters or difflib.get_close_matches(key, keys, n=1, cutoff=0.5)
+    return f"unknown key (did you mean {closest[0]!r}?)" if closest else "unknown key"
+
+
 def validate(model: type[Model], data: dict, path: Path) -> Model:
-    """Validate ``data`` into ``model``; the first error becomes a ConfigError."""
+    """Validate ``data`` into ``model``; the first error becomes a ConfigError. An unknown key comes
+    first: a misspelt key is also a missing one, and the missing one is the consequence."""
     try:
         return model.model_validate(data)
     except ValidationError as exc:
         errors = exc.errors()
-        first = errors[0]
+        first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         message = first["msg"].removeprefix("Value error, ")
         if first["type"] == "extra_forbidden":
-            message = "unknown key"
+            message = unknown_key_message(model, first["loc"])
         elif first["type"] == "missing":
             message = "required field is missing"
         raise ConfigError(path, _field_path(first["loc"]), message, more=len(errors) - 1) from None
