@@ -22,14 +22,15 @@ import sys
 from mamba_hil.visible_text import visible
 
 LEVELS = ("debug", "info", "warning", "error")
+DEFAULT_LEVEL = "info"  # every command's: state changes, mode switches and faults are shown, chatter is not
 # Loggers whose repeated messages are thinned out (a driver retrying a connection forever).
 RETRYING_LOGGERS = ("drivers.qtm_mocap",)
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
 
-def add_arguments(parser: argparse.ArgumentParser, default: str = "info") -> None:
-    parser.add_argument("--log-level", choices=LEVELS, default=default,
-                        help=f"the least severe messages to log (default: {default})")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log-level", choices=LEVELS, default=DEFAULT_LEVEL,
+                        help=f"the least severe messages to log on stderr (default: {DEFAULT_LEVEL})")
 
 
 def under_journald(stream=None) -> bool:
@@ -93,7 +94,7 @@ class RepeatBackoff(logging.Filter):
         return True
 
 
-def setup(level: str = "info") -> None:
+def setup(level: str = DEFAULT_LEVEL) -> None:
     """Configure the root logger for this process (call once, at the start of a command)."""
     handler = logging.StreamHandler(sys.stderr)
     if under_journald():

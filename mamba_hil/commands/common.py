@@ -15,10 +15,16 @@ def add_config_arguments(p: argparse.ArgumentParser, default: str | None = None)
     p.add_argument("--config", default=default, required=default is None, metavar="FILE",
                    help="scenario YAML (it names its robot and lab files)" + (" (default: fig7)" if default else ""))
     p.add_argument("--lab", default=None, metavar="FILE", help="lab YAML, instead of the scenario's")
-    p.add_argument("--can-interface", choices=("socketcan", "virtual"), default=None)
-    p.add_argument("--can-channel", default=None, help="e.g. can0, vcan0")
-    p.add_argument("--qtm-host", default=None)
-    p.add_argument("--qtm-port", type=PORT, default=None)
+    p.add_argument("--can-interface", choices=("socketcan", "virtual"), default=None,
+                   help="the joint bus: socketcan (a kernel interface, see --can-channel) or virtual (a bus inside "
+                        "this process, nobody else on it); overrides the lab's can.interface")
+    p.add_argument("--can-channel", default=None, metavar="NAME",
+                   help="the SocketCAN interface, e.g. can0, vcan0; overrides the lab's can.channel")
+    p.add_argument("--qtm-host", default=None, metavar="HOST",
+                   help="the QTM computer's name or address; overrides the lab's qtm.host")
+    p.add_argument("--qtm-port", type=PORT, default=None, metavar="PORT",
+                   help="QTM's real-time TCP port (the emulator's, for sim and run --with-sim); overrides the "
+                        "lab's qtm.port (default 22223)")
 
 
 def mission_from_args(args: argparse.Namespace) -> Mission:

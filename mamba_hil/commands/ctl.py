@@ -36,9 +36,13 @@ CONNECT_TIMEOUT_S = 10.0  # a loaded machine may take seconds to open the transp
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ctl", help="send arm/start/stop/abort to a running daemon, or show its status",
-                       description="Exit status: 0 accepted, 7 refused (by the daemon or its access control), "
+                       description="Command a running daemon (mamba-hil run) over zenoh, on the lab file's "
+                                   "zenoh.listen endpoints with its credentials, or show its status. "
+                                   "Exit status: 0 accepted, 7 refused (by the daemon or its access control), "
                                    "2 config error, 8 no daemon reachable.")
-    p.add_argument("action", choices=(*Command, "status"))
+    p.add_argument("action", choices=(*Command, "status"),
+                   help="arm (a --persist daemon: the next run), start (an armed daemon), stop (in order: the gait "
+                        "winds down), abort (zero references at once), status (print the daemon's last status)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", metavar="FILE", help="the daemon's scenario file (its lab file is used)")
     src.add_argument("--lab", metavar="FILE", help="the daemon's lab file")

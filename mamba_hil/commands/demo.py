@@ -19,13 +19,18 @@ from mamba_vocabulary import Command, ExitCode
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="simulated field run: plant, modules, QTM and daemon in one process")
+    p = sub.add_parser("demo", help="simulated field run: plant, modules, QTM and daemon in one process",
+                       description="A whole simulated field run in one process: the plant simulator, the emulated "
+                                   "joint modules on an in-process CAN bus, the emulated QTM server and the daemon, "
+                                   "through the real drivers, in lockstep (--realtime: on the wall clock). It prints "
+                                   "the run folder (config.yaml, run.mcap, can.log, summary.json, the figures) and "
+                                   "the summary. Exit status: the run's outcome (the README's table).")
     p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario YAML (default: fig7)")
     p.add_argument("--out", type=Path, default=Path("runs"), help="runs directory (default: ./runs)")
     p.add_argument("--realtime", action="store_true", help="run on the wall clock instead of lockstep")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     live_view.add_arguments(p)
-    service_log.add_arguments(p, default="warning")
+    service_log.add_arguments(p)
     p.set_defaults(func=run)
 
 

@@ -22,7 +22,10 @@ MAX_STEPS = 200_000  # --duration-s / --step-s: the study keeps every step (abou
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("gait", help="characterise a lateral-undulation gait on the dynamic plant")
+    p = sub.add_parser("gait", help="characterise a lateral-undulation gait on the dynamic plant",
+                       description="Swim an open-loop lateral-undulation gait on the dynamic plant from rest and "
+                                   "print its steady motion, averaged over the last gait cycles: forward speed, "
+                                   "turning rate, the CM's lateral amplitude, joint tracking and peak torque.")
     p.add_argument("--alpha-deg", type=number(-90.0, 90.0, "deg"), required=True, help="amplitude alpha (deg)")
     p.add_argument("--omega-deg-s", type=number(0.0, 720.0, "deg/s", low_open=True), required=True,
                    help="angular frequency omega (deg/s)")

@@ -37,11 +37,18 @@ PREVIEWS: dict[str, tuple[str, Callable[[Mission], dict]]] = {
     "kinematic": ("preview a scenario on a kinematic vehicle (seconds, no plant)", _kinematic),
     "dynamic": ("preview a scenario on the dynamic plant (the control loop, no wires)", _dynamic),
 }
+_OUTPUT = " It prints the run summary; exit status: the run's outcome (the README's table)."
+DESCRIPTIONS = {
+    "kinematic": "The guidance on a constant-speed vehicle whose heading follows the reference through a first-order "
+                 "lag (the level of Theorem 1): tune r_m and the gains in seconds before a wet run." + _OUTPUT,
+    "dynamic": "The daemon's control loop on the plant simulator (the Kelasidi model with the joint servos) in one "
+               "process, without wires or real time." + _OUTPUT,
+}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     for name, (text, runner) in PREVIEWS.items():
-        p = sub.add_parser(name, help=text)
+        p = sub.add_parser(name, help=text, description=DESCRIPTIONS[name])
         p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario YAML (default: fig7)")
         p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
         p.set_defaults(func=lambda args, runner=runner: run(args, runner))

@@ -13,7 +13,11 @@ from mamba_hil.config import Mission
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sim", help="the simulated robot: plant, emulated CAN modules and QTM server, real time")
+    p = sub.add_parser("sim", help="the simulated robot: plant, emulated CAN modules and QTM server, real time",
+                       description="The simulated robot in real time, for a daemon in another process or on another "
+                                   "machine (mamba-hil run with the same files): the plant, the emulated joint modules "
+                                   "on the lab's CAN bus (vcan0 by default) and the emulated QTM server (port 22223 "
+                                   "by default). SIGINT, SIGTERM or SIGHUP stop it.")
     add_config_arguments(p)
     p.add_argument("--duration-s", type=RUN_SECONDS, default=None, help="stop after this much simulated time (s)")
     live_view.add_arguments(p)
