@@ -17,6 +17,25 @@ _ALLOWED: dict[State, frozenset[State]] = {
     State.ABORTED: frozenset({State.WAIT}),
 }
 
+# Each state in an operator's words, and what can be done there (the commands the control loop takes
+# in it: :meth:`mamba_hil.control_logic.ControlLoop.command`); "idle" is a daemon between runs.
+_STATE_WORDS: dict[str, str] = {
+    State.CONFIGURE: "the daemon is still configuring",
+    State.WAIT: "the daemon is waiting for valid poses and every joint module (it arms itself once they report)",
+    State.ARMED: "the daemon is armed already (start begins the run)",
+    State.RUNNING: "a run is in progress (stop or abort ends it)",
+    State.STOPPING: "the run is winding down to a stop (abort stops it at once)",
+    State.STOPPED: "the run has ended (arm prepares the next)",
+    State.ABORTED: "the run was aborted (arm prepares the next)",
+    "idle": "no run is in progress (arm starts the next one)",
+}
+
+
+def refusal(command: str, state: str) -> str:
+    """Why the daemon refused ``command`` in ``state``, in plain words (the reason ``ctl`` prints)."""
+    return f"cannot {command} now: {_STATE_WORDS.get(state, f'the daemon is in state {state}')}"
+
+
 @dataclass(frozen=True)
 class Transition:
     t: float

@@ -16,6 +16,7 @@ from drivers.wire_json import Command, CommandReply
 from drivers.zenoh_settings import Grant, SessionSpec, ZenohSettingsError, build_config
 from mamba_hil.config import ConfigError, LabConfig
 from mamba_hil.config.lab import ZenohGrant, ZenohSpec
+from mamba_hil.lifecycle import refusal
 
 
 def _grant(grant: ZenohGrant) -> Grant:
@@ -54,4 +55,4 @@ def command_answer(command: Command, state: Callable[[], str], act: Callable[[Co
     before = state()
     accepted = act(command)
     return CommandReply(command.name, accepted, state(), command.id,
-                        None if accepted else f"{command.name!r} is not allowed in state {before}")
+                        None if accepted else refusal(command.name, before))
