@@ -1,4 +1,5 @@
-"""systemd service notification (sdnotify): READY when armed, STATUS lines, the watchdog from the loop.
+"""systemd service notification (sdnotify): READY when armed, STATUS lines, the watchdog from the loop,
+STOPPING when the daemon begins to shut down.
 
 An observer of the run outputs (:class:`mamba_hil.run_outputs.RunOutputs`): it reads the state, the
 mode and the poses from the messages the run logs anyway, and pings the watchdog on every control tick
@@ -52,6 +53,11 @@ class ServiceNotifier:
         if now >= self._next_watchdog:
             self._next_watchdog = now + self._watchdog_every_s
             self._send("WATCHDOG=1")
+
+    def stopping(self) -> None:
+        """The daemon is shutting down (its last run is over, or a signal ended it between runs): systemd
+        shows the unit as deactivating rather than taking the exit for a crash (``STOPPING=1``)."""
+        self._send("STOPPING=1")
 
     def status(self, text: str) -> None:
         if text != self._status:

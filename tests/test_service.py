@@ -14,6 +14,7 @@ from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
 from mamba_hil.service_log import RepeatBackoff
+from mamba_hil.service_notify import ServiceNotifier
 from mamba_vocabulary import ExitCode
 
 pytestmark = DAEMON_PROCESSES
@@ -34,6 +35,17 @@ def test_a_message_repeated_every_second_is_let_through_ever_more_rarely():
     # another message (the connection is back) starts afresh: the next failure is reported at once
     assert backoff.filter(record("QTM streaming %s", 604.0))
     assert backoff.filter(record("QTM at %s:%d not reachable: %s", 604.5))
+
+
+def test_stopping_reaches_a_real_notify_socket(tmp_path, monkeypatch):
+    path = str(tmp_path / "notify.sock")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as receiver:
+        receiver.bind(path)
+        receiver.settimeout(5.0)
+        monkeypatch.setenv("NOTIFY_SOCKET", path)
+        notifier = ServiceNotifier.from_environment()
+        notifier.stopping()
+        assert receiver.recv(4096) == b"STOPPING=1"
 
 
 @pytest.mark.timeout(300)
@@ -76,6 +88,7 @@ def test_the_daemon_notifies_systemd_and_logs_for_journald(tmp_path):
     statuses = [d for d in datagrams if d.startswith("STATUS=")]
     assert any(re.fullmatch(r"STATUS=state running; mode 1: path following; pose age \d+\.\d\d s", s) for s in statuses)
     assert any(s.startswith("STATUS=state stopped;") for s in statuses)
+    assert datagrams[-1] == "STOPPING=1" and datagrams.count("STOPPING=1") == 1  # the last word, after the run
     # the loop pings at most twice per WATCHDOG_USEC (1 s), and it does all along the run (> 3 s)
     assert datagrams.count("WATCHDOG=1") >= 4
     lines = stderr_path.read_text().splitlines()

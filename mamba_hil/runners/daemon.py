@@ -361,6 +361,8 @@ async def run_daemon(mission: Mission, runs_dir: Path | None = None, *, bus=None
         while persist and await daemon.wait_for_arm():
             result = await daemon.run_once(in_thread_finish=True)
     finally:
+        if daemon.notifier is not None:
+            daemon.notifier.stopping()
         for sig in STOP_SIGNALS:
             loop.remove_signal_handler(sig)
         if daemon.mocap is not None:
