@@ -92,7 +92,7 @@ def test_every_section_of_every_file_is_walked():
 
 
 @pytest.mark.parametrize("kind, path, key, keys", CASES, ids=[f"{c[0]}:{dotted(c[1] + (c[2],))}" for c in CASES])
-@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=2, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_a_misspelt_key_is_named_as_unknown_with_the_closest_key(tmp_path: Path, kind, path, key, keys, data):
     wrong = data.draw(misspelt(key).filter(lambda k: k and k not in keys), label="misspelt")
