@@ -4,6 +4,10 @@ Under systemd (``JOURNAL_STREAM`` set and naming this process's stderr) the jour
 itself, so a line carries no time of its own; it starts with the syslog priority (``<4>`` ...), which
 journald reads as the entry's level. On a terminal a line starts with the local time.
 
+A message shows as one line whatever it holds: a control character in it (a newline or an ANSI escape
+from a name, a peer's reply, an exception's text) is written as its escape (:mod:`mamba_hil.visible_text`),
+so no message forges another line or recolours the terminal; only a traceback spans lines.
+
 A message repeated by a reconnecting driver (QTM unreachable, every ``reconnect_s``) is let through
 with a growing interval (:class:`RepeatBackoff`), with the number of repeats it held back.
 """
@@ -15,15 +19,18 @@ import logging
 import os
 import sys
 
+from mamba_hil.visible_text import visible
+
 LEVELS = ("debug", "info", "warning", "error")
+DEFAULT_LEVEL = "info"  # every command's: state changes, mode switches and faults are shown, chatter is not
 # Loggers whose repeated messages are thinned out (a driver retrying a connection forever).
 RETRYING_LOGGERS = ("drivers.qtm_mocap",)
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
 
-def add_arguments(parser: argparse.ArgumentParser, default: str = "info") -> None:
-    parser.add_argument("--log-level", choices=LEVELS, default=default,
-                        help=f"the least severe messages to log (default: {default})")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log-level", choices=LEVELS, default=DEFAULT_LEVEL,
+                        help=f"the least severe messages to log on stderr (default: {DEFAULT_LEVEL})")
 
 
 def under_journald(stream=None) -> bool:
@@ -39,7 +46,15 @@ def under_journald(stream=None) -> bool:
     return (st.st_dev, st.st_ino) == (int(device), int(inode))
 
 
-class JournalFormatter(logging.Formatter):
+class VisibleFormatter(logging.Formatter):
+    """A formatter whose line (logger name, message) shows every control character as its escape; the
+    traceback of ``exc_info`` follows on lines of its own."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        return visible(super().formatMessage(record))
+
+
+class JournalFormatter(VisibleFormatter):
     """``<priority>logger: message``: no timestamp (journald adds its own), the level as syslog priority."""
 
     def format(self, record: logging.LogRecord) -> str:
@@ -79,13 +94,13 @@ class RepeatBackoff(logging.Filter):
         return True
 
 
-def setup(level: str = "info") -> None:
+def setup(level: str = DEFAULT_LEVEL) -> None:
     """Configure the root logger for this process (call once, at the start of a command)."""
     handler = logging.StreamHandler(sys.stderr)
     if under_journald():
         handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        handler.setFormatter(VisibleFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
     for old in list(root.handlers):
         root.removeHandler(old)
