@@ -5,11 +5,18 @@ the time (``now``, on the daemon's monotonic clock or the simulated clock) and m
 the wires. Every decision is logged through the sink (the run recorder, telemetry, or both).
 
 Safety properties held here, whatever the input:
-* every reference leaves clamped to the joint limits and slew-limited (an abort goes to zero at once);
-* a pose that is invalid, non-finite, out of order or teleporting never reaches the guidance;
+* every reference leaves clamped to the joint limits and slew-limited (an abort goes to zero at once):
+  at most one period's worth of the slew limit a tick, and after a gap in the loop (the process
+  stopped) from the reference the modules' watchdog has put in force meanwhile;
+* a pose that is invalid, non-finite, or one the robot cannot have made (:mod:`mamba_hil.pose_judge`:
+  on the daemon's clock and the mocap's, speed, yaw rate, innovation) never reaches the guidance;
 * no valid pose for ``pose_timeout_s`` holds phi0 = 0 (straight), for ``pose_lost_timeout_s`` stops;
-* a silent, leaking, hot or faulted module, or a joint that does not follow its reference (stuck),
-  stops or aborts the run, per ``control.fault_response``;
+  poses that keep coming but are all implausible for ``pose_timeout_s``, or that stand still while the
+  robot swims, are a mocap fault (``control.mocap_fault_response``);
+* a silent, leaking, hot or faulted module, a joint that does not follow its reference (stuck), a
+  measured angle beyond the joint limit plus its margin, or a mean gap to the reference beyond what the
+  servo can hold, stops or aborts the run, per ``control.fault_response``; such angles never reach the
+  CM estimate (the reference in force stands in for them);
 * a non-finite estimate (or plant, reported by a simulator through :meth:`ControlLoop.fail`) aborts at once.
 
 Every stop carries a :class:`mamba_vocabulary.Stop`: its reason (whether that is a fault, the exit
@@ -32,13 +39,12 @@ from mamba_hil.gait import clamp_references, lateral_undulation
 from mamba_hil.joint_motion import JointMotionMonitor
 from mamba_hil.kinematics import estimate_links
 from mamba_hil.lifecycle import Lifecycle
+from mamba_hil.pose_judge import FrozenWatch, PoseJudge
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil.summary import RunSummary
 from mamba_vocabulary import Command, FaultKind, State, Stop, StopReason
 
 RUN_ALLOWANCE_S = 60.0  # on top of duration_s, for a simulated run's time limit: waiting, start and stop ramps
-MAX_POSE_SPEED_M_S = 2.0  # faster apparent motion of the head is a mocap glitch, not the robot
-MIN_POSE_JUMP_M = 0.5
 
 
 def run_time_limit_s(scenario: ScenarioConfig) -> float:
@@ -89,7 +95,10 @@ class ControlLoop:
         self.gait = s.gait
         self.n_joints = r.n_joints
         self.limit = r.joints.limit_rad
+        self.plausible_angle = r.joints.plausible_rad
+        self.max_tracking_error = r.servo.max_tracking_error_rad
         self.max_rate = r.joints.max_rate_rad_s
+        self.watchdog = r.module_watchdog
         self.lifecycle = Lifecycle()
         self.guidance = GuidanceController.from_mission(mission)
         self.summary = RunSummary.for_mission(mission, self.guidance.path)
@@ -97,7 +106,10 @@ class ControlLoop:
         self.stop: Stop | None = None
         self.last_step: ControlStep | None = None
         self._joint_angles = np.zeros(self.n_joints)
-        self._last_pose: PoseSample | None = None
+        self._judge = PoseJudge(r.motion)
+        self._frozen = FrozenWatch()
+        self._refusals = 0  # implausible poses since the last accepted one
+        self._refusal = ""  # why the last one was refused
         self._last_pose_arrival: float | None = None
         self._pose_warned = False
         self._phi0 = 0.0
@@ -186,33 +198,36 @@ class ControlLoop:
         self.sink.write(ch.FAULTS, {"t": now, "kind": kind, "severity": severity, "node_id": node, "message": message}, now)
 
     # ----- poses -----------------------------------------------------------------------------
-    def _acceptable(self, sample: PoseSample) -> str | None:
-        if not sample.valid:
-            return "invalid"
-        if not sample.is_finite():
-            return "non-finite"
-        last = self._last_pose
-        if last is not None:
-            if sample.t <= last.t or sample.frame <= last.frame:
-                return "out of order"
-            jump = math.hypot(sample.x - last.x, sample.y - last.y)
-            if jump > max(MIN_POSE_JUMP_M, MAX_POSE_SPEED_M_S * (sample.t - last.t)):
-                return f"jump of {jump:.2f} m"
-        return None
-
     def on_pose(self, sample: PoseSample, now: float, source: str = "qtm") -> ControlStep | None:
         """A new mocap sample arrived at ``now``; runs the guidance when the robot is driven."""
         self.stats.poses += 1
         self.sink.write(ch.POSE, ch.pose_message(sample, now, source), now)
-        problem = self._acceptable(sample)
-        if problem is not None:
+        if self.state not in (State.RUNNING, State.STOPPING) and self.pose_age(now) > self.control.pose_timeout_s:
+            self._judge.reset()  # not driven and no pose lately: whatever comes next is the new baseline
+        verdict = self._judge.judge(sample, now)
+        if not verdict.accepted:
             self.stats.poses_rejected += 1
+            if verdict.implausible:
+                if self._refusals == 0:
+                    self._fault(now, FaultKind.POSE_REFUSED, "warning", None, f"pose refused: {verdict.reason}")
+                self._refusals += 1
+                self._refusal = verdict.reason or ""
             return None
-        self._last_pose = sample
+        if verdict.rebaselined:
+            self._fault(now, FaultKind.POSE_REBASELINED, "info", None,
+                        f"the mocap clock restarted (a new measurement): frame {sample.frame} at {sample.t:.3f} s")
+        self._refusals = 0
         self._last_pose_arrival = now
         if self._pose_warned:
             self._pose_warned = False
             self._fault(now, FaultKind.POSE_RECOVERED, "info", None, "valid poses again")
+        if self.state == State.RUNNING and self._amplitude(now, State.RUNNING) >= 1.0:
+            if self._frozen.add(sample, now):
+                self._mocap_fault(now, FaultKind.MOCAP_FROZEN,
+                                  "mocap frozen: the pose has not moved for 1 s while the robot swims")
+                return None
+        else:
+            self._frozen.reset()
         r = self.mission.robot
         links = estimate_links(np.array([sample.x, sample.y]), sample.heading, self._joint_angles,
                                r.links.length_m, r.head_marker.offset_m)
@@ -255,21 +270,40 @@ class ControlLoop:
     def pose_age(self, now: float) -> float:
         return math.inf if self._last_pose_arrival is None else now - self._last_pose_arrival
 
+    def _mocap_fault(self, now: float, kind: FaultKind, detail: str) -> None:
+        """A pose stream that cannot be trusted: the configured response (an orderly stop by default)."""
+        response = self.control.mocap_fault_response
+        self._fault(now, kind, response, None, detail)
+        stop = Stop(StopReason.MOCAP_FAULT, detail)
+        if response == "abort":
+            self._go(State.ABORTED, now, stop)
+        elif self.state == State.RUNNING:
+            self._go(State.STOPPING, now, stop)
+
     # ----- modules ---------------------------------------------------------------------------
     def _check_modules(self, now: float, health: ModuleHealth) -> None:
         angles = np.asarray(health.joint_angles, dtype=float)
         known = np.isfinite(angles)
-        self._joint_angles = np.where(known, angles, self._joint_angles)
+        with np.errstate(invalid="ignore"):
+            implausible = known & ~(np.abs(angles) <= self.plausible_angle)
+        believed = known & ~implausible
         responses = self.control.fault_response
         worst: tuple[str, str] | None = None
         # Before arming, silence is what the wait is for, not a fault.
         watching = self.state in (State.ARMED, State.RUNNING, State.STOPPING)
         current: set[tuple[int, FaultKind]] = {(n, FaultKind.MODULE_SILENT) for n in health.silent} if watching else set()
         current |= {(n, FaultKind(f)) for n, faults in health.faults.items() for f in faults}
+        current |= {(self._joint_nodes[j], FaultKind.JOINT_ANGLE_IMPLAUSIBLE) for j in implausible.nonzero()[0]}
         if self.state in (State.RUNNING, State.STOPPING):
             fresh = np.ones(self.n_joints, bool) if health.fresh is None else np.asarray(health.fresh, bool)
-            self._motion.add(self._refs, np.where(fresh & known, self._joint_angles, np.nan))
+            self._motion.add(self._refs, np.where(fresh & believed, angles, np.nan))
             current |= {(self._joint_nodes[j], FaultKind.JOINT_STUCK) for j in self._motion.stuck()}
+            off_track = self._motion.off_track(self.max_tracking_error)
+            current |= {(self._joint_nodes[j], FaultKind.JOINT_TRACKING_ERROR) for j in off_track}
+            believed[off_track] = False
+        # The estimate takes the angles the daemon believes; for the others the reference in force stands in
+        # (the servo follows it), and a joint never heard keeps what it had.
+        self._joint_angles = np.where(believed, angles, np.where(known, self._refs, self._joint_angles))
         for node, kind in sorted(current - self._active_faults):
             response = getattr(responses, kind, responses.other)
             self._fault(now, kind, response, node, f"module {node}: {kind.text}")
@@ -316,7 +350,10 @@ class ControlLoop:
             elif c.auto_start:
                 self._go(State.RUNNING, now, "auto start")
         elif state == State.RUNNING:
-            if age > c.pose_lost_timeout_s:
+            if age > c.pose_timeout_s and self._refusals:
+                self._mocap_fault(now, FaultKind.MOCAP_IMPLAUSIBLE, f"mocap implausible: {self._refusals} poses refused "
+                                  f"in {c.pose_timeout_s:g} s, the last: {self._refusal}")
+            elif age > c.pose_lost_timeout_s:
                 self._go(State.STOPPING, now, Stop(StopReason.POSE_LOST, f"{c.pose_lost_timeout_s:g} s"))
             elif age > c.pose_timeout_s and not self._pose_warned:
                 self._pose_warned = True
@@ -325,6 +362,14 @@ class ControlLoop:
                 self._go(State.STOPPING, now, Stop(StopReason.DURATION_REACHED))
         elif state == State.STOPPING and self._amplitude(now, State.STOPPING) <= 0.0:
             self._go(State.STOPPED, now, self.stop)
+
+    def _held_references(self, gap: float) -> np.ndarray:
+        """The references in force at the modules ``gap`` s after the last ones were sent: those, while their
+        watchdog holds them (``robot.module_watchdog``), then zero, or (limp) wherever the joints are."""
+        w = self.watchdog
+        if gap <= w.reference_timeout_s + w.hold_s:
+            return self._refs
+        return np.zeros(self.n_joints) if w.then == "zero" else clamp_references(self._joint_angles, self.limit)
 
     def tick(self, now: float, health: ModuleHealth) -> JointCommand:
         """One control period: watchdogs, lifecycle, the gait; returns the references to send."""
@@ -344,9 +389,12 @@ class ControlLoop:
         if state == State.ABORTED:
             refs = target
         else:
-            dt = 0.0 if self._last_tick is None else min(max(now - self._last_tick, 0.0), 2.0 / self.control.rate_hz)
-            step = self.max_rate * dt
-            refs = clamp_references(self._refs + np.clip(target - self._refs, -step, step), self.limit)
+            gap = 0.0 if self._last_tick is None else max(now - self._last_tick, 0.0)
+            # A reference step a tick is what the servo follows within that tick: never more than one period's
+            # worth, whatever time has passed; after a gap the slew starts from what the modules hold by now.
+            step = self.max_rate * min(gap, 1.0 / self.control.rate_hz)
+            held = self._held_references(gap)
+            refs = clamp_references(held + np.clip(target - held, -step, step), self.limit)
         self._refs = refs
         self._last_tick = now
         return JointCommand(refs, enable=True)

@@ -6,6 +6,10 @@ through a clear range, a healthy servo follows it (lagging, slightly attenuated)
 put. So over a sliding window of ``window_s`` the check compares ranges, not values, which makes it
 blind to the servo's phase lag: a joint is stuck when its reference moved by at least
 ``min_reference_range`` while its measured angle moved by less than ``min_motion_ratio`` of that.
+
+Over the same window a joint is off track when the mean gap between reference and measured angle is
+larger than the servo can hold (the phase lag of a healthy servo averages out; an encoder offset, a
+module reporting another joint's angle, does not).
 """
 
 from __future__ import annotations
@@ -48,3 +52,12 @@ class JointMotionMonitor:
         with np.errstate(invalid="ignore"):
             stuck = (ref_range >= self.min_reference_range) & (moved < self.min_motion_ratio * ref_range)
         return stuck.nonzero()[0].tolist()
+
+    def off_track(self, max_gap: float) -> list[int]:
+        """0-based indices of the joints whose mean reference - measurement over the full window exceeds
+        ``max_gap`` (none until it is full; a joint with a stale report in its window is not judged)."""
+        if self._k < self._window.shape[1]:
+            return []
+        gap = self._window[: self._n].mean(axis=1) - self._window[self._n :].mean(axis=1)
+        with np.errstate(invalid="ignore"):
+            return (np.abs(gap) > max_gap).nonzero()[0].tolist()

@@ -97,6 +97,13 @@ class FaultKind(StrEnum):
     NON_FINITE = "non_finite"  # the plant or the estimate became NaN/inf
     COMMAND_REFUSED = "command_refused"  # a command the state does not allow
     LOG_REJECTED = "log_rejected"  # a message the run log refused (mamba_hil.recording)
+    # loop integrity (issue 23): joint angles and poses judged by what the robot can do
+    JOINT_ANGLE_IMPLAUSIBLE = "joint_angle_implausible", True  # measured beyond the joint limit + its margin
+    JOINT_TRACKING_ERROR = "joint_tracking_error", True  # mean reference - measurement beyond what the servo allows
+    POSE_REFUSED = "pose_refused"  # a pose the daemon found implausible (the first of a run of them)
+    POSE_REBASELINED = "pose_rebaselined"  # the mocap clock restarted (a new QTM measurement): judged afresh
+    MOCAP_FROZEN = "mocap_frozen"  # the pose does not move while the robot swims
+    MOCAP_IMPLAUSIBLE = "mocap_implausible"  # poses keep coming, none of them one the robot can have made
 
     @property
     def cleared(self) -> str:
@@ -140,6 +147,7 @@ class StopReason(StrEnum):
     POSE_LOST = "pose_lost", ExitCode.FAULT, True, "pose lost for {detail}"
     ESTIMATE_NON_FINITE = "estimate_non_finite", ExitCode.FAULT, True, "estimate not finite: {detail}"
     PLANT_NON_FINITE = "plant_non_finite", ExitCode.FAULT, True, "plant state not finite: {detail}"
+    MOCAP_FAULT = "mocap_fault", ExitCode.FAULT, True, "{detail}"  # frozen or implausible poses (issue 23)
 
     @property
     def mission_end(self) -> bool:

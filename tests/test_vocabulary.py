@@ -114,6 +114,23 @@ def _pose_lost(mission):
     return r.loop
 
 
+def _mocap_fault(mission):
+    """The mocap stream freezes (the last pose repeated with new frame numbers) while the robot swims."""
+    class Frozen(Robot):
+        def run(self, seconds, until=None):
+            for _ in range(int(round(seconds / DT))):
+                if self.k % 5 == 0:
+                    self.loop.on_pose(PoseSample(self.t, self.k, min(0.15 * self.t, 0.3), 0.0, 0.1, 0.0), self.t)
+                self.refs = self.loop.tick(self.t, ModuleHealth(self.refs)).horizontal
+                self.t += DT
+                self.k += 1
+                if self.loop.lifecycle.finished:
+                    return
+    r = Frozen(mission)
+    r.run(5.0)
+    return r.loop
+
+
 def _estimate_non_finite(mission):
     loop = ControlLoop(mission)
     loop.tick(0.0, ModuleHealth(np.zeros(loop.n_joints)))
@@ -139,6 +156,7 @@ DRIVERS = {
     StopReason.POSE_LOST: (_pose_lost, ExitCode.FAULT),
     StopReason.ESTIMATE_NON_FINITE: (_estimate_non_finite, ExitCode.FAULT),
     StopReason.PLANT_NON_FINITE: (_plant_non_finite, ExitCode.FAULT),
+    StopReason.MOCAP_FAULT: (_mocap_fault, ExitCode.FAULT),
 }
 
 

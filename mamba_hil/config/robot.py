@@ -32,10 +32,17 @@ class Links(StrictModel):
 class Joints(StrictModel):
     limit_deg: bounded(0.1, 90.0)
     max_rate_deg_s: bounded(0.1, 3600.0) = 180.0  # reference slew limit at the topside
+    # A measured angle beyond limit + margin is no angle the joint can have: a module fault, never an estimate.
+    measurement_margin_deg: bounded(0.0, 90.0) = 10.0
 
     @property
     def limit_rad(self) -> float:
         return math.radians(self.limit_deg)
+
+    @property
+    def plausible_rad(self) -> float:
+        """The largest measured angle the daemon believes: the limit plus the measurement margin."""
+        return math.radians(self.limit_deg + self.measurement_margin_deg)
 
     @property
     def max_rate_rad_s(self) -> float:
@@ -84,6 +91,29 @@ class Servo(StrictModel):
     kd_nm_s_per_rad: bounded(0.0, 1000.0)
     torque_limit_nm: bounded(1e-3, 1000.0)
     delay_s: bounded(0.0, 1.0) = 0.0  # reference-to-motion delay
+    # The largest mean gap between reference and measured angle (over control.stuck_joint.window_s) that
+    # the servo can hold; None: torque_limit / kp, where it pushes with all its torque.
+    max_tracking_error_deg: bounded(0.1, 180.0) | None = None
+
+    @property
+    def max_tracking_error_rad(self) -> float:
+        if self.max_tracking_error_deg is not None:
+            return math.radians(self.max_tracking_error_deg)
+        return self.torque_limit_nm / self.kp_nm_per_rad
+
+
+class Motion(StrictModel):
+    """What the head body can do, swimming and undulating: poses beyond it are mocap faults, not the robot.
+    The defaults are about three to five times what the Mamba's lab gait shows (0.30 m/s, 37 deg/s,
+    0.4 m/s^2 at the head marker in the fig7 run)."""
+
+    max_speed_m_s: bounded(0.01, 10.0) = 1.0
+    max_yaw_rate_deg_s: bounded(1.0, 3600.0) = 180.0
+    max_acceleration_m_s2: bounded(0.01, 100.0) = 2.0
+
+    @property
+    def max_yaw_rate_rad_s(self) -> float:
+        return math.radians(self.max_yaw_rate_deg_s)
 
 
 class CanRates(StrictModel):
@@ -108,6 +138,7 @@ class RobotConfig(StrictModel):
     head_marker: HeadMarker = HeadMarker()
     fluid: Fluid = Fluid()
     servo: Servo
+    motion: Motion = Motion()
     can: CanRates = CanRates()
     module_watchdog: ModuleWatchdog = ModuleWatchdog()
 

@@ -241,6 +241,7 @@ class ControlSpec(StrictModel):
     module_timeout_s: bounded(0.01, 60.0) = 0.3  # a module not heard from this long is silent
     stuck_joint: StuckJointSpec = StuckJointSpec()
     fault_response: FaultResponse = FaultResponse()
+    mocap_fault_response: Response = "stop"  # a frozen or implausible pose stream (mocap_frozen, mocap_implausible)
 
     @model_validator(mode="after")
     def _timeouts_ordered(self) -> "ControlSpec":
