@@ -117,6 +117,14 @@ class CheckedProtocol(QTMProtocol):
             self._stall.cancel()
             self._stall = None
 
+    def _on_no_more_data(self, packet) -> None:
+        """Not streaming on this connection (UDP, or not yet): NoMoreData is the reply to GetCurrentFrame
+        when QTM has no frame, and :meth:`CheckedConnection.current_frame` gets None for it."""
+        if self.on_packet is None:
+            self._deliver_promise(None)
+        else:
+            super()._on_no_more_data(packet)
+
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_stall()
         super().connection_lost(exc)
@@ -138,6 +146,13 @@ class CheckedConnection(QRTConnection):
     def local_host(self) -> str:
         """This end's address of the TCP connection: where QTM sends UDP frames by default."""
         return self._protocol.transport.get_extra_info("sockname")[0]
+
+    async def current_frame(self, components: list[str]) -> QRTPacket | None:
+        """``GetCurrentFrame <components>``: QTM's latest frame, None when it has none (NoMoreData).
+        Only while frames do not stream on this connection (they would be taken for the reply)."""
+        reply = await asyncio.wait_for(self._protocol.send_command(f"getcurrentframe {' '.join(components)}"),
+                                       timeout=self._timeout)
+        return reply if isinstance(reply, QRTPacket) else None
 
     async def stream_frames_udp(self, frames: str, udp_port: int, components: list[str]) -> None:
         """``StreamFrames <frames> UDP:<port> <components>``. QTM answers it only with an Error, so

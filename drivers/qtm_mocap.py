@@ -5,10 +5,15 @@ protocol version reply, finds the body by name in ``GetParameters General 6D``, 
 6D) with residuals at ``Frequency:n`` and hands every frame to ``on_pose`` as a :class:`PoseSample` in
 the world frame and SI units. Transport ``tcp``: frames on the command connection; ``udp``: the TCP
 connection stays for commands and events, and ``StreamFrames ... UDP:<port>`` brings the frames to
-a UDP socket the driver owns (one Data packet per datagram, parsed with qtm-rt's packet class,
-accepted from QTM's address only). A background task reconnects after ``reconnect_s`` whenever the
-connection drops, the stream turns out unusable, or (UDP) no datagram arrives for
-``stream_timeout_s``. Nothing a server sends can raise out of the driver.
+a UDP socket the driver owns (one Data packet per datagram, parsed with qtm-rt's packet class).
+A UDP stream is locked to one source, QTM's address and the port its stream comes from: the first
+source on QTM's address whose frame agrees with the frame QTM reports on the TCP connection
+(``GetCurrentFrame``, within ``LOCK_TOLERANCE_S``). Datagrams from any other source are ignored and
+counted (``stats.foreign``), so another process on the same host cannot steer the robot; when the
+locked source goes silent for ``stream_timeout_s`` the driver reconnects and locks afresh (a stream
+taken over ends in silence, then a pose timeout, never in a blind run). A background task reconnects
+after ``reconnect_s`` whenever the connection drops, the stream turns out unusable, or (UDP) the
+stream is silent. Nothing a server sends can raise out of the driver.
 
 What reaches ``on_pose``: one sample per frame whose header passes the checks (the component
 asked for, the body in it, timestamp >= 0, frame number and timestamp increasing within the
@@ -19,7 +24,11 @@ failing the header checks, and packets that cannot be decoded, count in ``stats.
 not delivered; of those, a frame number equal to the last one counts in ``stats.duplicates``, an
 older one in ``stats.late`` (a reordered or late datagram). Frame tracking starts afresh on every
 connection and after QTM's Connected / CaptureStarted / RTfromFileStarted events, since QTM numbers
-frames anew then.
+frames anew then; frame number and timestamp both going back by more than ``RESTART_BACK_S`` is such
+a new measurement too (its frames may come before the event: UDP, or a fast simulation), counted in
+``stats.restarts``. A frame number that jumps further ahead than the capture rate allows in the time
+received, or a timestamp that does not match the frame number at the capture rate, is refused,
+counted (``stats.implausible``) and logged; the frames after it are judged against the last good one.
 """
 
 from __future__ import annotations
@@ -30,8 +39,9 @@ import logging
 import math
 import time
 import xml.etree.ElementTree as ET
+from collections import deque
 from collections.abc import Awaitable, Callable, Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import partial
 from typing import Literal
 
@@ -46,7 +56,18 @@ LOG = logging.getLogger(__name__)
 NO_MORE_DATA = wire.HEADER.pack(wire.HEADER.size, wire.QRTPacketType.PacketNoMoreData.value)
 
 MAX_POSITION_MM = 1e7  # 10 km: anything farther is not a pose in a lab
-STALE_LIMIT = 20  # consecutive non-increasing frames: the stream is unusable, reconnect
+STALE_LIMIT = 20  # consecutive non-increasing or implausible frames: the stream is unusable, reconnect
+LOCK_TOLERANCE_S = 1.0  # a UDP source is QTM's when its frame is this close to QTM's current frame (TCP)
+VERIFY_EVERY_S = 0.5  # a source found not to be QTM's is not checked again for this long
+LOCK_SETTLE_TURNS = 20  # event-loop turns for the datagrams sent before QTM's reply to arrive
+MAX_CHECKS = 4  # sources checked at once
+PRE_REQUEST_LISTEN_S = 0.05  # the UDP socket listens this long before the stream request (a 20 Hz sender is heard)
+LOCK_BACKLOG = 64  # datagrams of the source being checked, kept to be delivered once it is QTM's
+JUMP_SLACK_S = 2.0  # frame numbers may run this far ahead of the receive time (jitter, a simulation faster than real time)
+TIMESTAMP_TOLERANCE_S = 0.25  # timestamp against frame number / capture rate between two frames
+RESTART_BACK_S = 1.0  # frame number and timestamp both this far back: a new measurement, not a late frame
+WARN_EVERY_S = 1.0  # refused streams are logged at most this often
+CONTEST_QUIET_S = 5.0  # after two sources sent QTM's frames, no source is locked until this long without
 # Events after which QTM numbers frames afresh (a new measurement or playback).
 RESTART_EVENTS = {QRTEvent.EventConnected, QRTEvent.EventCaptureStarted, QRTEvent.EventRTfromFileStarted}
 
@@ -95,6 +116,10 @@ class QtmStats:
     gaps: int = 0  # capture frames missing between consecutive frames of the stream
     reconnects: int = 0  # sessions opened by the background task after the first attempt
     stream_timeouts: int = 0  # UDP streams that went silent (the driver reconnected)
+    foreign: int = 0  # UDP datagrams not from the source of QTM's stream (ignored)
+    implausible: int = 0  # of the rejected: frame-number jumps and timestamps the capture rate cannot explain
+    restarts: int = 0  # new measurements seen in the numbering (frame number and timestamp restarted)
+    contested: int = 0  # UDP: another source sent frames as plausible as the locked one's (taken over?)
 
 
 class _Unusable(Exception):
@@ -175,29 +200,48 @@ class _Session:
     body_index: int
     euler: bool
     frame_step: int  # capture frames between two streamed frames
+    capture_hz: float
     udp: asyncio.DatagramTransport | None = None
-    last_arrival: float = 0.0  # monotonic time of the last datagram (UDP)
+    last_arrival: float = 0.0  # monotonic time of the last datagram from the locked source (UDP)
     last_frame: int | None = None
     last_timestamp_us: int | None = None
+    last_received: float = 0.0  # monotonic time of the last frame accepted
     stale_run: int = 0
+    requested: bool = False  # (UDP) QTM has been asked for the stream: datagrams before are none of its
+    provisional: bool = False  # (UDP) the source is locked, its check against QTM's current frame pending
+    heard: tuple[str, int] | None = None  # (UDP) the first source on QTM's address heard from
+    others: bool = False  # (UDP) a second one has been heard: every lock waits for its check
+    source: tuple[str, int] | None = None  # (UDP) the locked source of QTM's stream
+    checks: dict[tuple[str, int], "_SourceCheck"] = field(default_factory=dict)  # (UDP) sources being checked
+    refused: dict[tuple[str, int], float] = field(default_factory=dict)  # (UDP) sources found not QTM's, and when
 
     def close(self) -> None:
+        for check in self.checks.values():
+            check.task.cancel()
         with contextlib.suppress(Exception):
             self.connection.disconnect()
         if self.udp is not None:
             self.udp.close()
 
 
-class _UdpFrames(asyncio.DatagramProtocol):
-    """The driver's UDP socket: datagrams from QTM's address go to ``on_datagram``."""
+@dataclass
+class _SourceCheck:
+    """A UDP source on QTM's address being compared with QTM's current frame: its newest frame and its
+    latest datagrams, delivered if it turns out to be QTM's."""
 
-    def __init__(self, source: str, on_datagram: Callable[[bytes], None]) -> None:
-        self._source = source
+    newest: tuple[int, int]  # frame number, timestamp (us)
+    task: asyncio.Task
+    backlog: deque[bytes] = field(default_factory=lambda: deque(maxlen=LOCK_BACKLOG))
+
+
+class _UdpFrames(asyncio.DatagramProtocol):
+    """The driver's UDP socket: every datagram goes to ``on_datagram`` with its source (address, port)."""
+
+    def __init__(self, on_datagram: Callable[[bytes, tuple[str, int]], None]) -> None:
         self._on_datagram = on_datagram
 
     def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
-        if addr[0] == self._source:
-            self._on_datagram(data)
+        self._on_datagram(data, (addr[0], addr[1]))
 
 
 class QtmMocap:
@@ -222,6 +266,8 @@ class QtmMocap:
         self._session: _Session | None = None
         self._task: asyncio.Task | None = None
         self._last_delivered: tuple[int, int] | None = None  # (frame, timestamp) across sessions
+        self._warned: dict[str, float] = {}  # what was last logged as refused, and when
+        self._contested_at = -math.inf  # monotonic time two UDP sources last sent QTM's frames
 
     @property
     def stats(self) -> QtmStats:
@@ -331,9 +377,8 @@ class QtmMocap:
         spec = self._spec
         body_index, capture_hz = parse_parameters(await connection.get_parameters(["general", "6d"]), spec.body)
         euler = spec.components == "6deuler"
-        session = _Session(
-            connection, lost, body_index, euler, frame_step=max(1, round(capture_hz / self.stream_rate_hz))
-        )
+        session = _Session(connection, lost, body_index, euler,
+                           frame_step=max(1, round(capture_hz / self.stream_rate_hz)), capture_hz=capture_hz)
         frames, components = f"frequency:{self.stream_rate_hz}", ["6deulerres" if euler else "6dres"]
         try:
             if spec.transport == "tcp":
@@ -341,9 +386,13 @@ class QtmMocap:
                                                on_packet=partial(self._on_packet, session))
             else:
                 session.udp, _ = await asyncio.get_running_loop().create_datagram_endpoint(
-                    lambda: _UdpFrames(connection.peer_host, partial(self._on_datagram, session)),
+                    lambda: _UdpFrames(partial(self._on_datagram, session)),
                     local_addr=(connection.local_host, spec.udp_port or 0))
                 session.last_arrival = time.monotonic()
+                # A moment to hear who sends before QTM is asked to: a source heard then is not QTM's stream,
+                # and no source is locked before QTM vouches for it.
+                await asyncio.sleep(PRE_REQUEST_LISTEN_S)
+                session.requested = True
                 await connection.stream_frames_udp(frames, session.udp.get_extra_info("sockname")[1], components)
         except BaseException:
             session.close()  # its UDP socket too
@@ -361,7 +410,147 @@ class QtmMocap:
 
     # --- frames ----------------------------------------------------------------------------
 
-    def _on_datagram(self, session: _Session, datagram: bytes) -> None:
+    def _warn(self, what: str, message: str, *args) -> None:
+        """A warning about refused frames, at most every WARN_EVERY_S per kind (a flood is one line a second)."""
+        now = time.monotonic()
+        if now - self._warned.get(what, -math.inf) >= WARN_EVERY_S:
+            self._warned[what] = now
+            LOG.warning(message, *args)
+
+    def _on_datagram(self, session: _Session, datagram: bytes, source: tuple[str, int]) -> None:
+        if source == session.source:
+            self._on_stream_datagram(session, datagram)
+            if session.provisional:  # its newest frame, for the check under way
+                self._check_source(session, datagram, source)
+            return
+        if datagram == NO_MORE_DATA:  # what QTM sends before the first frame: nothing to judge
+            return
+        on_qtm_host = source[0] == session.connection.peer_host
+        if on_qtm_host and (not session.requested or session.heard not in (None, source)):
+            session.others = True  # sent before QTM was asked for frames, or a second source
+        if on_qtm_host and session.requested:
+            session.heard = session.heard or source
+            if session.provisional and source != session.source:
+                self._check_source(session, datagram, source)
+                return
+            if session.source is None and time.monotonic() - self._contested_at >= CONTEST_QUIET_S:
+                if not session.others and not session.checks:
+                    # The only source QTM's host has sent from: its stream, at once (a simulation in lockstep
+                    # meets no extra delay); the check against QTM's current frame follows, and a source
+                    # that fails it is dropped.
+                    session.source, session.provisional = source, True
+                    self._on_stream_datagram(session, datagram)
+                    self._check_source(session, datagram, source)
+                else:
+                    self._check_source(session, datagram, source)
+                return
+            if session.source is not None:
+                self._check_contest(session, datagram, source)
+        self._stats.foreign += 1
+        self._warn("foreign", "QTM UDP: datagrams from %s:%d ignored: not the source of QTM's stream (%s)",
+                   source[0], source[1], "%s:%d" % session.source if session.source else "none locked")
+
+    def _check_source(self, session: _Session, datagram: bytes, source: tuple[str, int]) -> None:
+        """Check this source's newest frame against QTM's current frame (asked on TCP); until it passes, keep its
+        latest datagrams (a provisionally locked source: they are delivered meanwhile)."""
+        try:
+            packet = data_packet(datagram)
+        except Exception:  # noqa: BLE001 - undecodable: nothing to check it with
+            packet = None
+        check = session.checks.get(source)
+        if check is not None:
+            if not session.provisional:
+                check.backlog.append(datagram)
+            if packet is not None and packet.framenumber > check.newest[0]:
+                check.newest = (packet.framenumber, packet.timestamp)
+            return
+        now = time.monotonic()
+        if packet is None or len(session.checks) >= MAX_CHECKS or now - session.refused.get(source, -math.inf) < VERIFY_EVERY_S:
+            if source != session.source:
+                self._stats.foreign += 1
+            return
+        check = _SourceCheck((packet.framenumber, packet.timestamp), asyncio.ensure_future(self._lock_if_qtm(session, source)))
+        if not session.provisional:
+            check.backlog.append(datagram)
+        session.checks[source] = check
+
+    async def _lock_if_qtm(self, session: _Session, source: tuple[str, int]) -> None:
+        try:
+            current = await session.connection.current_frame(["6d"])
+        except Exception as exc:  # noqa: BLE001 - no answer: check again at a later datagram
+            LOG.debug("QTM GetCurrentFrame failed: %r", exc)
+            current = None
+        check = session.checks[source]
+        tolerance_frames = LOCK_TOLERANCE_S * session.capture_hz + session.frame_step
+
+        def matches() -> bool:
+            frame, timestamp = check.newest
+            return (abs(current.framenumber - frame) <= tolerance_frames
+                    and abs(current.timestamp - timestamp) <= LOCK_TOLERANCE_S * 1e6)
+
+        for _ in range(LOCK_SETTLE_TURNS):  # datagrams sent before the reply may still wait in the socket
+            if current is None or matches():
+                break
+            await asyncio.sleep(0)
+        del session.checks[source]
+        provisional = session.provisional and session.source == source
+        if (current is None or not matches()) and provisional:  # QTM has no such frame: not its stream
+            LOG.error("QTM UDP: the stream from %s:%d is not QTM's (its frame %d, QTM's %s): dropped", *source,
+                      check.newest[0], "none" if current is None else current.framenumber)
+            session.source, session.provisional, session.last_frame, session.others = None, False, None, True
+            session.refused[source] = time.monotonic()
+            return
+        if current is None:  # QTM has no frame to compare with: checked again at a later datagram
+            self._stats.foreign += len(check.backlog)
+            return
+        if not matches():
+            self._stats.foreign += len(check.backlog)
+            if len(session.refused) >= LOCK_BACKLOG:  # many ports: forget the oldest
+                del session.refused[min(session.refused, key=session.refused.get)]
+            session.refused[source] = time.monotonic()
+            frame, timestamp = check.newest
+            self._warn("refused", "QTM UDP: %s:%d sends frame %d at %.3f s, QTM is at frame %d at %.3f s: not "
+                       "QTM's stream, ignored", source[0], source[1], frame, timestamp / 1e6, current.framenumber,
+                       current.timestamp / 1e6)
+            return
+        if provisional:
+            session.provisional = False
+            LOG.info("QTM UDP stream from %s:%d confirmed", *source)
+            return
+        if session.provisional:  # QTM vouches for this one, not (yet) for the provisional one: this is its stream
+            LOG.error("QTM UDP: %s:%d sends QTM's frames, not %s:%d: locked to it instead", *source, *session.source)
+            session.refused[session.source] = time.monotonic()
+            session.source, session.provisional, session.last_frame = None, False, None
+        if session.source is not None or time.monotonic() - self._contested_at < CONTEST_QUIET_S or session.lost.is_set():
+            self._stats.foreign += len(check.backlog)
+            return
+        session.source = source
+        LOG.info("QTM UDP stream locked to %s:%d", *source)
+        for datagram in check.backlog:
+            self._on_stream_datagram(session, datagram)
+
+    def _check_contest(self, session: _Session, datagram: bytes, source: tuple[str, int]) -> None:
+        """A datagram from another port of QTM's host while a source is locked: if its frame is as plausible
+        as the stream's, either may be the impostor. The session ends, and no source is locked again until
+        CONTEST_QUIET_S pass without this: no poses (the daemon's pose timeouts stop the run), never a
+        stream that may be someone else's."""
+        if session.last_frame is None:
+            return
+        try:
+            packet = data_packet(datagram)
+        except Exception:  # noqa: BLE001 - undecodable: not a frame at all
+            return
+        if packet is None or abs(packet.framenumber - session.last_frame) > (
+                LOCK_TOLERANCE_S * session.capture_hz + session.frame_step):
+            return
+        self._stats.contested += 1
+        self._contested_at = time.monotonic()
+        LOG.error("QTM UDP: %s:%d sends frames as plausible as the locked stream's (%s:%d): the stream may be taken "
+                  "over; no poses until %.0f s without this", source[0], source[1], *session.source, CONTEST_QUIET_S)
+        session.source = None  # nothing more from either
+        session.lost.set()
+
+    def _on_stream_datagram(self, session: _Session, datagram: bytes) -> None:
         session.last_arrival = time.monotonic()
         try:
             packet = data_packet(datagram)
@@ -396,6 +585,13 @@ class QtmMocap:
         if got is None or session.body_index >= len(got[1]) or timestamp < 0:
             stats.rejected += 1
             return None
+        now = time.monotonic()
+        if (session.last_frame is not None and frame < session.last_frame
+                and timestamp < session.last_timestamp_us - RESTART_BACK_S * 1e6):
+            stats.restarts += 1
+            LOG.info("QTM numbers frames afresh (frame %d at %.3f s after frame %d at %.3f s): a new measurement",
+                     frame, timestamp / 1e6, session.last_frame, session.last_timestamp_us / 1e6)
+            session.last_frame = session.last_timestamp_us = None
         if session.last_frame is not None and (
             frame <= session.last_frame or timestamp <= session.last_timestamp_us
         ) or (frame, timestamp) == self._last_delivered:
@@ -410,8 +606,19 @@ class QtmMocap:
                 session.lost.set()
             return None
         if session.last_frame is not None:
+            problem = _jump_problem(session, frame, timestamp, now)
+            if problem is not None:
+                stats.rejected += 1
+                stats.implausible += 1
+                self._warn("implausible", "QTM frame refused: %s", problem)
+                session.stale_run += 1
+                if session.stale_run >= STALE_LIMIT:
+                    LOG.warning("QTM frames keep jumping; reconnecting")
+                    session.lost.set()
+                return None
             stats.gaps += max(0, round((frame - session.last_frame) / session.frame_step) - 1)
         session.last_frame, session.last_timestamp_us, session.stale_run = frame, timestamp, 0
+        session.last_received = now
 
         position, rotation, residual = got[1][session.body_index]
         t = timestamp / 1e6
@@ -428,3 +635,17 @@ class QtmMocap:
             return PoseSample.invalid(t, frame)
         x, y, z, heading_world = world_from_qtm(tuple(position), heading, self._spec.world_from_qtm)
         return PoseSample(t, frame, x, y, z, heading_world, residual=residual.residual / 1000.0)
+
+
+def _jump_problem(session: _Session, frame: int, timestamp: int, now: float) -> str | None:
+    """Why a frame after the last accepted one of ``session`` cannot be QTM's next (None: it can)."""
+    frames = frame - session.last_frame
+    capture_s = frames / session.capture_hz
+    received_s = now - session.last_received
+    if capture_s > received_s + JUMP_SLACK_S:
+        return (f"frame number jumped {frames} ({capture_s:.1f} s of capture) in {received_s:.1f} s received, "
+                f"from {session.last_frame} to {frame}")
+    stamped_s = (timestamp - session.last_timestamp_us) / 1e6
+    if abs(stamped_s - capture_s) > TIMESTAMP_TOLERANCE_S + 0.01 * capture_s:
+        return f"timestamp advanced {stamped_s:.3f} s over {frames} frames ({capture_s:.3f} s at {session.capture_hz:g} Hz)"
+    return None

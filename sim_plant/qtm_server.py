@@ -10,7 +10,9 @@ Noise and dropouts come from :mod:`sim_plant.mocap_noise`, latency from the scen
 Remote control as QTM has it (TakeControl/ReleaseControl, New, Close, Start, Stop, Trig, Load, Save,
 SetQTMEvent) drives the emulated measurement of :mod:`sim_plant.qtm_measurement`; events follow a
 command's reply after ``EVENT_DELAY_S``, as QTM's do (qtm-rt's clients wait for them only after the
-reply). Under load: at most ``max_connections`` (a new one evicts a client that does not read its
+reply). As QTM, a new measurement (New, a capture start, RT from file) numbers frames afresh: the
+next frame captured is frame 1 at timestamp 0; :meth:`QtmServer.new_measurement` does what a lab's
+New + Start does, without a client. Under load: at most ``max_connections`` (a new one evicts a client that does not read its
 replies or is stuck mid-packet, else it is refused), idle and partial-packet timeouts, bounded
 buffers per connection, and commands served in turns (one per client per loop turn, a client that
 does not read is not served until it does), so that a flood cannot starve a good client.
@@ -58,6 +60,8 @@ EVENT_DELAY_S = 0.02  # an event leaves this long after the reply of the command
 QTM_VERSION_REPLY = "QTM Version is 2.17 (build 4000), mamba-hil emulator"
 CONTROL_COMMANDS = {"new", "close", "start", "stop", "load", "save", "trig", "event", "setqtmevent"}
 NEED_CONTROL = "You must be master to issue this command"
+# The events of a new measurement: the frames after them are numbered from 1, timestamps from 0.
+NUMBERING_EVENTS = frozenset({Event.EventConnected, Event.EventCaptureStarted, Event.EventRTfromFileStarted})
 
 
 def qtm_from_world(
@@ -247,6 +251,8 @@ class QtmServer:
             for k in range(self._limits.cameras))
         self._port = qtm_spec.port
         self._frame_number = 0
+        self._time_origin = 0.0  # simulated time of the current measurement's timestamp 0
+        self._renumber = False  # a new measurement began: the next frame is its first
         self.packets_streamed = 0  # data packets handed to a TCP connection or the UDP socket
         self._pending: deque[_Frame] = deque()
         self._latest: _Frame | None = None
@@ -274,6 +280,7 @@ class QtmServer:
 
     @property
     def frames_published(self) -> int:
+        """The number of the last frame captured (frames of the current measurement)."""
         return self._frame_number
 
     @property
@@ -353,13 +360,16 @@ class QtmServer:
         if not math.isfinite(t):
             LOG.warning("QTM emulator: ignoring a capture frame at non-finite time %r", t)
             return
+        if self._renumber:
+            self._renumber, self._frame_number, self._time_origin = False, 0, t
         self._frame_number += 1
         seen = self._noise.observe(_checked_pose(pose))
         self._measurement.record(self._frame_number, seen)
         due = t + self._sim.latency_s + max(0.0, extra_latency_s)
         if self._pending:
             due = max(due, self._pending[-1].due_t)
-        self._pending.append(_Frame(self._frame_number, round(t * 1e6), seen, due, self._content))
+        timestamp_us = round((t - self._time_origin) * 1e6)
+        self._pending.append(_Frame(self._frame_number, timestamp_us, seen, due, self._content))
         while self._pending and self._pending[0].due_t <= t + 1e-9:
             self._release(self._pending.popleft())
 
@@ -635,6 +645,25 @@ class QtmServer:
             client.send(codec.error(str(refused)))
             return
         client.send(codec.command(reply))
+        self._follow(events)
+
+    def new_measurement(self) -> None:
+        """What a lab's New + Start (after a Stop, if one is running) does: the capture restarts, its frames
+        are numbered from 1 and stamped from 0, and every client gets the events QTM sends for it
+        (CaptureStopped, Connected, CaptureStarted or WaitingForTrigger). Call it in the event loop."""
+        events: list[Event] = []
+        for name in ("stop", "new", "start"):
+            try:
+                events += self._measurement.command(name, "", self._frame_number)[1]
+            except CommandRefused:  # Stop with nothing running, New in preview: QTM's answer, no event
+                pass
+        self._follow(events)
+
+    def _follow(self, events: list[Event]) -> None:
+        """A command's events, EVENT_DELAY_S apart after its reply; a new measurement numbers frames afresh."""
+        if NUMBERING_EVENTS.intersection(events):  # nothing captured before it is streamed after it
+            self._renumber, self._latest = True, None
+            self._pending.clear()
         loop = asyncio.get_running_loop()
         for k, value in enumerate(events, start=1):
             timer = loop.call_later(EVENT_DELAY_S * k, self._timed_event, value)

@@ -38,6 +38,9 @@ def test_the_qtm_rt_internals_the_hardening_uses_are_still_there() -> None:
     assert hasattr(protocol.request_queue, "popleft")
     assert list(inspect.signature(Receiver).parameters) == ["handlers"]
     assert "callback" in inspect.signature(QTMProtocol.send_command).parameters
+    # current_frame's NoMoreData: the handler table holds the bound method, the promise is delivered by name
+    assert protocol._handlers[qtm_rt.packet.QRTPacketType.PacketNoMoreData] == protocol._on_no_more_data
+    assert callable(protocol._deliver_promise)
     assert QTMProtocol.data_received.__qualname__ == "QTMProtocol.data_received"
     assert list(inspect.signature(QRTConnection).parameters) == ["protocol", "timeout"]
     assert inspect.getsource(QRTConnection.byte_order).count("send_command") == 1

@@ -225,6 +225,7 @@ class ScriptedQtm:
         self.refuse_udp = refuse_udp
         self.refuse_after_s = refuse_after_s  # how long a UDP stream request waits for its refusal
         self.udp_port: int | None = None  # where the last UDP stream request asked for frames
+        self.current: bytes | None = None  # the reply to GetCurrentFrame (None: NoMoreData, no frame yet)
         self.server: asyncio.Server | None = None
 
     async def start(self) -> int:
@@ -249,6 +250,8 @@ class ScriptedQtm:
                         writer.write(codec.command("Version set to 1.25"))
                 elif text.startswith("getparameters"):
                     writer.write(codec.xml(codec.parameters_xml((1, 25), {"general", "6d"}, 100.0, ["mamba_head"])))
+                elif text.startswith("getcurrentframe"):
+                    writer.write(self.current or codec.no_more_data())
                 elif text.startswith("byteorder"):
                     writer.write(codec.command("Byte order is little endian"))
                 elif text.startswith("streamframes") and "udp:" in text and self.refuse_udp:
@@ -410,3 +413,31 @@ def test_stop_ends_the_driver_even_when_wait_for_swallows_the_cancellation() -> 
 ], ids=["6deulerres", "6d", "no-components", "size-0", "past-the-end", "fewer-than-counted", "no-count"])
 def test_components_must_lie_inside_their_data_packet(packet: bytes, fits: bool) -> None:
     assert components_fit(packet) is fits
+
+
+def test_an_implausible_frame_jump_is_refused_counted_and_logged(caplog) -> None:
+    """Frame numbers 5e7 ahead (more capture than the time received allows), or a timestamp 1000 s ahead
+    of its frame number at the capture rate: refused, counted, logged; the stream goes on from the last
+    good frame (issue 23 §1)."""
+    async def scenario():
+        fake = ScriptedQtm()
+        samples: list[PoseSample] = []
+        mocap = QtmMocap(driver_spec(await fake.start()), samples.append)
+        await mocap.start()
+        fake.send(frame(10))
+        fake.send(frame(20))
+        fake.send(frame(50_000_000))  # its timestamp matches its number: the jump itself is implausible
+        fake.send(frame(30))
+        fake.send(frame(40, timestamp=10_000 * 40 + 1_000_000_000))  # +1000 s
+        fake.send(frame(50))
+        await until(lambda: samples and samples[-1].frame == 50)
+        stats = mocap.stats
+        await mocap.stop()
+        await fake.stop()
+        return [s.frame for s in samples], stats
+
+    with caplog.at_level("WARNING", logger="drivers.qtm_mocap"):
+        frames, stats = run(scenario())
+    assert frames == [10, 20, 30, 50]
+    assert (stats.implausible, stats.rejected, stats.reconnects) == (2, 2, 0)
+    assert "frame number jumped" in caplog.text

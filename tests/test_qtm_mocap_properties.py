@@ -1,6 +1,6 @@
 """Hypothesis: a fake QTM server reorders frames, runs frame numbers and timestamps backwards or makes
-them jump, and mixes in packets of absurd sizes and wrong types. The driver never crashes, never
-delivers a frame out of order or an invalid pose as valid, counts every frame it did not deliver,
+them jump (or disagree with each other), and mixes in packets of absurd sizes and wrong types. The driver never crashes, never
+delivers a frame out of order (but for a new measurement) or an invalid pose as valid, counts every frame it did not deliver,
 and hangs up and reconnects when the stream is unusable (test_qtm_mocap.py has the single cases).
 """
 
@@ -13,7 +13,9 @@ import struct
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.qtm_mocap import MAX_POSITION_MM, STALE_LIMIT, QtmMocap
+from drivers.qtm_mocap import MAX_POSITION_MM, RESTART_BACK_S, STALE_LIMIT, TIMESTAMP_TOLERANCE_S, QtmMocap
+from sim_plant import qtm_codec as codec
+from sim_plant.qtm_codec import Event
 
 from mamba_vocabulary.samples import PoseSample
 from asyncio_support import run, until
@@ -24,8 +26,9 @@ FIRST_FRAME = 1000  # the frames the test sends are numbered from here
 
 
 def check_delivered(samples: list[PoseSample]) -> None:
-    for before, after in zip(samples, samples[1:]):
-        assert after.frame > before.frame and after.t > before.t, (before, after)
+    for before, after in zip(samples, samples[1:]):  # in order, or a new measurement: both far back
+        assert (after.frame > before.frame and after.t > before.t
+                or after.frame < before.frame and after.t < before.t - RESTART_BACK_S), (before, after)
     for s in samples:
         if s.valid:
             values = (s.x, s.y, s.z, s.heading)
@@ -40,6 +43,27 @@ positions = st.one_of(
 frames = st.tuples(st.integers(-50, 50), st.one_of(st.integers(-10, 10**6), st.integers(10**12, 10**15)), positions)
 
 
+def admitted(sent: list) -> list[int]:
+    """The frames the driver's rules admit, sent at once: numbers and timestamps increasing, the timestamp
+    matching the frame number at the capture rate (100 Hz), both far back: a new measurement."""
+    expected, last, delivered = [], None, None
+    for offset, timestamp, _ in sent:
+        number = FIRST_FRAME + offset
+        if timestamp < 0:
+            continue
+        if last is not None and number < last[0] and timestamp < last[1] - RESTART_BACK_S * 1e6:
+            last = None
+        if last is not None and (number <= last[0] or timestamp <= last[1]) or (number, timestamp) == delivered:
+            continue
+        if last is not None:
+            capture_s = (number - last[0]) / 100.0
+            if abs((timestamp - last[1]) / 1e6 - capture_s) > TIMESTAMP_TOLERANCE_S + 0.01 * capture_s:
+                continue
+        expected.append(number)
+        last = delivered = (number, timestamp)
+    return expected
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(frames, max_size=STALE_LIMIT - 1))
 def test_frames_in_any_order_are_delivered_in_order_and_counted(sent):
@@ -51,7 +75,8 @@ def test_frames_in_any_order_are_delivered_in_order_and_counted(sent):
         await mocap.start()
         for offset, timestamp, position in sent:
             fake.send(frame(FIRST_FRAME + offset, position=position, timestamp=timestamp))
-        fake.send(frame(FIRST_FRAME + 100, timestamp=10**16))  # certainly fresh: the end marker
+        fake.send(codec.event(Event.EventCaptureStarted))  # a new measurement: numbering afresh ...
+        fake.send(frame(FIRST_FRAME + 100, timestamp=10**16))  # ... so the end marker is certainly fresh
         await until(lambda: samples and samples[-1].frame == FIRST_FRAME + 100)
         stats = mocap.stats
         await mocap.stop()
@@ -60,12 +85,7 @@ def test_frames_in_any_order_are_delivered_in_order_and_counted(sent):
 
     samples, stats = run(scenario())
     check_delivered(samples)
-    expected, last = [], None  # the frames the protocol admits: numbers and timestamps increasing
-    for offset, timestamp, _ in [*sent, (100, 10**16, None)]:
-        if timestamp >= 0 and (last is None or (offset > last[0] and timestamp > last[1])):
-            expected.append(FIRST_FRAME + offset)
-            last = (offset, timestamp)
-    assert [s.frame for s in samples] == expected
+    assert [s.frame for s in samples] == [*admitted(sent), FIRST_FRAME + 100]
     assert stats.received == len(sent) + 1 and stats.reconnects == 0
     assert sum(s.valid for s in samples) + stats.invalid + stats.rejected == stats.received
 

@@ -1,0 +1,109 @@
+"""A new QTM measurement numbers frames afresh, as a real QTM does (issue 23 §1): the emulator through
+qtm-rt (New, Start from a client; QtmServer.new_measurement from the simulator), and the driver
+re-baselining on it without a reconnect."""
+
+from __future__ import annotations
+
+import qtm_rt
+from qtm_rt.packet import QRTEvent, QRTPacket
+
+from asyncio_support import run, until
+from drivers.qtm_mocap import QtmMocap
+from mamba_hil.config.scenario import MocapSim, QtmServerSim
+from mamba_vocabulary.samples import PoseSample
+from sim_plant.qtm_server import QtmServer
+from test_qtm_mocap import driver_spec, pose_at, spec
+
+MOCAP = MocapSim(capture_rate_hz=100.0, server=QtmServerSim(discovery_port=None))
+
+
+async def _streaming(server: QtmServer) -> tuple[qtm_rt.QRTConnection, list[QRTPacket], list[QRTEvent]]:
+    events: list[QRTEvent] = []
+    conn = await qtm_rt.connect("127.0.0.1", port=server.port, on_event=events.append)
+    packets: list[QRTPacket] = []
+    await conn.stream_frames(components=["6d"], on_packet=packets.append)
+    return conn, packets, events
+
+
+async def _publish(server: QtmServer, packets: list, t0: float, n: int) -> None:
+    before = len(packets)
+    for k in range(n):
+        server.publish(t0 + 0.01 * k, pose_at(k))
+    await until(lambda: len(packets) >= before + n)
+
+
+def test_new_and_start_from_a_lab_script_number_frames_afresh() -> None:
+    async def scenario():
+        server = QtmServer(spec(), MOCAP)
+        await server.start()
+        conn, packets, events = await _streaming(server)
+        await _publish(server, packets, 0.0, 50)
+        assert [p.framenumber for p in packets[-2:]] == [49, 50]
+        lab = await qtm_rt.connect("127.0.0.1", port=server.port)
+        await lab.take_control("")
+        await lab.new()  # preview already: "Already connected"
+        await lab.start()
+        await until(lambda: QRTEvent.EventCaptureStarted in events)
+        packets.clear()
+        await _publish(server, packets, 0.5, 20)  # 0.5 s into the run, the capture's first frames
+        lab.disconnect()
+        conn.disconnect()
+        await server.stop()
+        return packets
+
+    packets = run(scenario())
+    assert [p.framenumber for p in packets] == list(range(1, 21))
+    assert [p.timestamp for p in packets] == [10_000 * k for k in range(20)]
+
+
+def test_new_measurement_does_what_new_and_start_do() -> None:
+    async def scenario():
+        server = QtmServer(spec(), MOCAP)
+        await server.start()
+        conn, packets, events = await _streaming(server)
+        await _publish(server, packets, 0.0, 30)
+        server.new_measurement()  # from preview: Start's capture
+        await until(lambda: QRTEvent.EventCaptureStarted in events)
+        await _publish(server, packets, 0.3, 10)
+        first = [p.framenumber for p in packets[30:]]
+        server.new_measurement()  # while capturing: Stop, New, Start
+        await until(lambda: events.count(QRTEvent.EventCaptureStarted) == 2)
+        await _publish(server, packets, 0.4, 10)
+        second = [(p.framenumber, p.timestamp) for p in packets[40:]]
+        conn.disconnect()
+        await server.stop()
+        return first, second, events
+
+    first, second, events = run(scenario())
+    assert first == list(range(1, 11))
+    assert second == [(k + 1, 10_000 * k) for k in range(10)]
+    assert events == [QRTEvent.EventCaptureStarted, QRTEvent.EventCaptureStopped, QRTEvent.EventConnected,
+                      QRTEvent.EventCaptureStarted]
+
+
+def test_the_driver_follows_a_new_measurement_without_reconnecting() -> None:
+    """Frames of the new measurement may come before its event (UDP, or a simulation faster than real
+    time): the numbering going back to 1 is enough."""
+    async def scenario(transport: str):
+        server = QtmServer(spec(), MOCAP)
+        await server.start()
+        samples: list[PoseSample] = []
+        mocap = QtmMocap(driver_spec(server.port, transport=transport), samples.append)
+        await mocap.start()
+        for k in range(300):  # 3 s of capture
+            server.publish(0.01 * k, pose_at(k))
+        await until(lambda: len(samples) >= 30)
+        server.new_measurement()
+        for k in range(300, 400):  # at once, before the events leave (20 ms later)
+            server.publish(0.01 * k, pose_at(k))
+        await until(lambda: len(samples) >= 40)
+        stats = mocap.stats
+        await mocap.stop()
+        await server.stop()
+        return samples, stats
+
+    for transport in ("tcp", "udp"):
+        samples, stats = run(scenario(transport))
+        assert [s.frame for s in samples[30:40]] == list(range(10, 101, 10)), transport
+        assert samples[30].t == 0.09 and stats.restarts == 1 and stats.reconnects == 0, (transport, stats)
+        assert all(s.valid for s in samples)
