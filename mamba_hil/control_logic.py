@@ -39,7 +39,7 @@ from mamba_hil.gait import clamp_references, lateral_undulation
 from mamba_hil.joint_motion import JointMotionMonitor
 from mamba_hil.kinematics import estimate_links
 from mamba_hil.lifecycle import Lifecycle
-from mamba_hil.pose_judge import FrozenWatch, PoseJudge
+from mamba_hil.pose_judge import FROZEN_WINDOW_S, FrozenWatch, PoseJudge
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil.summary import RunSummary
 from mamba_vocabulary import Command, FaultKind, State, Stop, StopReason
@@ -224,7 +224,7 @@ class ControlLoop:
         if self.state == State.RUNNING and self._amplitude(now, State.RUNNING) >= 1.0:
             if self._frozen.add(sample, now):
                 self._mocap_fault(now, FaultKind.MOCAP_FROZEN,
-                                  "mocap frozen: the pose has not moved for 1 s while the robot swims")
+                                  f"mocap frozen: the pose has not moved for {FROZEN_WINDOW_S:g} s while the robot swims")
                 return None
         else:
             self._frozen.reset()

@@ -16,21 +16,14 @@ from mamba_hil.pose_judge import HEADING_FLOOR_RAD, POSITION_FLOOR_M, PoseJudge
 from mamba_vocabulary import FaultKind, StopReason
 from mamba_vocabulary.samples import PoseSample
 
+import test_control_loop
+
 DT = 0.02  # 50 Hz ticks
 POSE_EVERY = 5  # 10 Hz poses
 SPEED = 0.15  # m/s along +x
 
 
-class ListSink:
-    def __init__(self):
-        self.messages = []
-
-    def write(self, channel, message, t):
-        self.messages.append((channel, message))
-
-    def of(self, channel):
-        return [m for c, m in self.messages if c == channel]
-
+class ListSink(test_control_loop.ListSink):
     def faults(self, kind):
         return [m for m in self.of("/faults") if m["kind"] == kind]
 

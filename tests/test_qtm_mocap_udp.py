@@ -17,13 +17,19 @@ from sim_plant.qtm_server import QtmServer
 from test_qtm_mocap import ScriptedQtm, assert_matches, driver_spec, frame, lockstep, pose_at, spec
 
 
+async def udp_stream(**changes) -> tuple[QtmServer, list[PoseSample], QtmMocap]:
+    """An emulator (100 Hz capture) and the driver streaming from it over UDP, collecting what it delivers."""
+    server = QtmServer(spec(), MocapSim(capture_rate_hz=100.0, server=QtmServerSim(discovery_port=None)))
+    await server.start()
+    samples: list[PoseSample] = []
+    mocap = QtmMocap(driver_spec(server.port, transport="udp", **changes), samples.append)
+    await mocap.start()
+    return server, samples, mocap
+
+
 def test_udp_stream_from_the_emulator_delivers_the_same_world_poses() -> None:
     async def scenario():
-        server = QtmServer(spec(), MocapSim(capture_rate_hz=100.0, server=QtmServerSim(discovery_port=None)))
-        await server.start()
-        samples: list[PoseSample] = []
-        mocap = QtmMocap(driver_spec(server.port, transport="udp"), samples.append)
-        await mocap.start()
+        server, samples, mocap = await udp_stream()
         assert mocap.connected and mocap.udp_port is not None
         await lockstep(server, samples, range(100))
         assert [s.frame for s in samples] == list(range(10, 101, 10))
@@ -137,11 +143,7 @@ def test_a_spoofing_process_on_the_same_host_changes_nothing() -> None:
         assert spoofer.stdout.readline() == b"spoofing\n"
 
         async def scenario():
-            server = QtmServer(spec(), MocapSim(capture_rate_hz=100.0, server=QtmServerSim(discovery_port=None)))
-            await server.start()
-            samples: list[PoseSample] = []
-            mocap = QtmMocap(driver_spec(server.port, transport="udp", udp_port=port), samples.append)
-            await mocap.start()
+            server, samples, mocap = await udp_stream(udp_port=port)
             await asyncio.sleep(0.2)  # the spoofer's datagrams race the stream's first
             await lockstep(server, samples, range(200))
             stats = mocap.stats
@@ -164,11 +166,7 @@ def test_a_second_source_with_qtms_own_frame_numbers_ends_the_stream() -> None:
     either source may be the impostor, so the driver delivers nothing more (the daemon's pose timeouts then
     stop the run): never a stream that may be someone else's."""
     async def scenario():
-        server = QtmServer(spec(), MocapSim(capture_rate_hz=100.0, server=QtmServerSim(discovery_port=None)))
-        await server.start()
-        samples: list[PoseSample] = []
-        mocap = QtmMocap(driver_spec(server.port, transport="udp"), samples.append)
-        await mocap.start()
+        server, samples, mocap = await udp_stream()
         await lockstep(server, samples, range(50))
         spoofer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         spoofer.bind(("127.0.0.1", 0))
