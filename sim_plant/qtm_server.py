@@ -247,6 +247,7 @@ class QtmServer:
             for k in range(self._limits.cameras))
         self._port = qtm_spec.port
         self._frame_number = 0
+        self._time_origin_us: int | None = 0  # time stamps count from here (None: from the next frame)
         self.packets_streamed = 0  # data packets handed to a TCP connection or the UDP socket
         self._pending: deque[_Frame] = deque()
         self._latest: _Frame | None = None
@@ -359,9 +360,19 @@ class QtmServer:
         due = t + self._sim.latency_s + max(0.0, extra_latency_s)
         if self._pending:
             due = max(due, self._pending[-1].due_t)
-        self._pending.append(_Frame(self._frame_number, round(t * 1e6), seen, due, self._content))
+        if self._time_origin_us is None:
+            self._time_origin_us = round(t * 1e6)
+        self._pending.append(_Frame(self._frame_number, round(t * 1e6) - self._time_origin_us, seen, due, self._content))
         while self._pending and self._pending[0].due_t <= t + 1e-9:
             self._release(self._pending.popleft())
+
+    def new_measurement(self) -> None:
+        """QTM's New and Start, as a lab script sends them mid-run: the clients get the events, and the
+        next frame is number 1 with time stamp 0 (placeholder for the poses branch's version)."""
+        self._frame_number = 0
+        self._time_origin_us = None
+        self.emit_event(Event.EventConnected)
+        self.emit_event(Event.EventCaptureStarted)
 
     async def drain(self) -> None:
         """Wait until everything sent so far has been handed to the sockets."""
