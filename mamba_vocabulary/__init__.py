@@ -147,6 +147,44 @@ class StopReason(StrEnum):
         return self in (StopReason.PATH_END, StopReason.DURATION_REACHED)
 
 
+class SimFaultKind(StrEnum):
+    """What a scenario's ``sim.faults`` entry (and a fault campaign's run) does to the simulated robot.
+
+    ``target``: what the fault acts on: ``module`` (it names a ``node``), ``mocap`` (the emulated QTM's
+    stream) or ``bus`` (the joint bus). ``unit``: what its ``value`` is (None: it takes none).
+    ``horizontal``: the module must have a planar joint. ``reported_as``: the ``/faults`` kind by which
+    the daemon names it (None where the daemon's reaction is not one fault of its own). docs/safety.md
+    gives each kind's expected reaction.
+    """
+
+    target: str
+    unit: str | None
+    horizontal: bool
+    reported_as: FaultKind | None
+
+    def __new__(cls, value: str, target: str, unit: str | None = None, horizontal: bool = False,
+                reported_as: FaultKind | None = None) -> "SimFaultKind":
+        obj = str.__new__(cls, value)
+        obj._value_ = value
+        obj.target, obj.unit, obj.horizontal, obj.reported_as = target, unit, horizontal, reported_as
+        return obj
+
+    LEAK = "leak", "module", None, False, FaultKind.LEAK  # the module's leak bit set
+    OVER_TEMPERATURE = "over_temperature", "module", None, False, FaultKind.OVER_TEMPERATURE  # it reads 80 C
+    SILENT = "silent", "module", None, False, FaultKind.MODULE_SILENT  # no status frames (it still listens)
+    STUCK = "stuck", "module", None, True, FaultKind.JOINT_STUCK  # the joint locks, no fault bit
+    ANGLE_OFFSET = "angle_offset", "module", "rad", True  # value added to the module's reported angle
+    MOCAP_FROZEN = "mocap_frozen", "mocap"  # the last pose repeated with new frame numbers
+    MOCAP_YAW_FLIP = "mocap_yaw_flip", "mocap"  # the heading reported 180 degrees off
+    MOCAP_GLITCH = "mocap_glitch", "mocap", "m"  # one frame: value m added to x, its timestamp +value s
+    MOCAP_NEW_MEASUREMENT = "mocap_new_measurement", "mocap"  # numbering and timestamps restart (QTM's New)
+    POSE_DROPOUT = "pose_dropout", "mocap", "s"  # the head body lost for value s
+    LATENCY_SPIKE = "latency_spike", "mocap", "s"  # the stream stalls for value s, then delivers late
+    BUS_OFF = "bus_off", "bus", "s"  # the modules' controller bus-off for value s
+    CAN_BURST = "can_burst", "bus", "s"  # every frame lost, both ways, for value s
+    CAN_RANDOM = "can_random", "bus", "s"  # a fifth of the frames lost at random, both ways, for value s
+
+
 @dataclass(frozen=True)
 class Stop:
     """A stop: its reason and the detail that goes with it (``module 3: leak``, ``SIGTERM``, ``3 s``)."""
@@ -166,4 +204,4 @@ class Stop:
                 "exit_code": int(self.reason.exit_code)}
 
 
-__all__ = ["Command", "ExitCode", "FaultKind", "Mode", "State", "Stop", "StopReason"]
+__all__ = ["Command", "ExitCode", "FaultKind", "Mode", "SimFaultKind", "State", "Stop", "StopReason"]

@@ -10,6 +10,7 @@ circular reference to test.
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -20,7 +21,9 @@ from hypothesis import strategies as st
 from mamba_hil.cli import main
 from mamba_hil.config import ConfigError, Mission, load_mission
 from test_config import dotted, leaves, mutate, required, scenario_data
-from mamba_hil.config.scenario import ScenarioConfig
+from mamba_hil.config.scenario import MAX_SIM_FAULTS, ScenarioConfig, SimFault
+from mamba_hil.config import CONFIG_DIR, load_robot
+from mamba_vocabulary import SimFaultKind
 
 BASE = scenario_data()
 LEAVES = [leaf for leaf, _ in leaves(BASE)]
@@ -119,3 +122,97 @@ LONG = "r" * 300 + ".yaml"
 ])
 def test_hostile_texts_are_one_line_errors(tmp_path, capsys, text, field, in_file):
     assert_one_line_error(write(tmp_path, text), field, capsys, in_file and tmp_path / in_file)
+
+
+# ----- sim.faults: rehearsed faults (issue 23 section 4) -----------------------------------------
+
+_ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")
+HORIZONTAL = sorted(m.node_id for m in _ROBOT.modules if m.axis == "horizontal")
+VERTICAL = sorted(m.node_id for m in _ROBOT.modules if m.axis == "vertical")
+ABSENT = sorted(set(range(1, 32)) - {m.node_id for m in _ROBOT.modules})
+DURATION_S = float(BASE["duration_s"])
+VALUES = {"rad": st.floats(-6.0, 6.0).filter(lambda v: abs(v) > 1e-3), "m": st.floats(-1000.0, 1000.0).filter(lambda v: v),
+          "s": st.floats(1e-3, 600.0)}
+
+
+@st.composite
+def valid_faults(draw, kinds=tuple(SimFaultKind)):
+    kind = draw(st.sampled_from(kinds))
+    fault = {"at_s": draw(st.floats(0.0, DURATION_S)), "kind": kind.value}
+    if kind.target == "module":
+        fault["node"] = draw(st.sampled_from(HORIZONTAL if kind.horizontal else HORIZONTAL + VERTICAL))
+    if kind.unit is not None:
+        fault["value"] = draw(VALUES[kind.unit])
+    return fault
+
+
+def _spoil(draw, fault: dict) -> tuple[dict, str]:
+    """One way ``fault`` becomes one the loader refuses, and the field of the entry it must name."""
+    kind = SimFaultKind(fault["kind"])
+    ways = ["kind", "at_s", "key"] + (["no_node", "absent_node"] if kind.target == "module" else ["node"])
+    ways += ["vertical"] if kind.horizontal else []
+    ways += ["no_value"] + (["bad_length"] if kind.unit == "s" else []) if kind.unit is not None else ["value"]
+    way = draw(st.sampled_from(ways))
+    fault = dict(fault)
+    if way == "kind":
+        fault["kind"] = draw(st.text(min_size=1, max_size=12).filter(lambda t: t not in set(SimFaultKind)))
+        return fault, "kind"
+    if way == "at_s":
+        fault["at_s"] = draw(st.floats(DURATION_S, 4 * 3600.0, exclude_min=True))
+        return fault, "at_s"
+    if way == "key":
+        key = draw(st.from_regex(r"[a-z_]{1,10}", fullmatch=True).filter(lambda k: k not in SimFault.model_fields))
+        fault[key] = 1
+        return fault, key
+    if way == "no_node":
+        del fault["node"]
+    elif way == "absent_node":
+        fault["node"] = draw(st.sampled_from(ABSENT))
+    elif way == "vertical":
+        fault["node"] = draw(st.sampled_from(VERTICAL))
+    elif way == "node":
+        fault["node"] = draw(st.sampled_from(HORIZONTAL))
+    if way in ("no_node", "absent_node", "vertical", "node"):
+        return fault, "node"
+    if way == "no_value":
+        del fault["value"]
+    elif way == "bad_length":
+        fault["value"] = draw(st.one_of(st.floats(-600.0, 0.0), st.floats(600.0, 1e6, exclude_min=True)))
+    else:
+        fault["value"] = draw(VALUES["s"])
+    return fault, "value"
+
+
+@st.composite
+def spoiled_lists(draw):
+    faults = draw(st.lists(valid_faults(), max_size=3))
+    bad, field = _spoil(draw, draw(valid_faults()))
+    k = draw(st.integers(0, len(faults)))
+    faults.insert(k, bad)
+    return faults, f"sim.faults[{k}].{field}"
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(spoiled_lists())
+def test_a_spoiled_sim_fault_is_a_one_line_error_naming_its_field(tmp_path, capsys, case):
+    faults, field = case
+    data = scenario_data()
+    data.setdefault("sim", {})["faults"] = faults
+    assert_one_line_error(write(tmp_path, data), field, capsys)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(valid_faults(), max_size=MAX_SIM_FAULTS))
+def test_valid_sim_faults_load_as_written(faults):
+    data = scenario_data()
+    data.setdefault("sim", {})["faults"] = faults
+    with tempfile.TemporaryDirectory() as folder:
+        mission = load_mission(write(Path(folder), data))
+    loaded = [f.model_dump(mode="json", exclude_none=True) for f in mission.scenario.sim.faults]
+    assert loaded == [{k: float(v) if k in ("at_s", "value") else v for k, v in f.items()} for f in faults]
+
+
+def test_sim_faults_are_bounded_in_number(tmp_path, capsys):
+    data = scenario_data()
+    data.setdefault("sim", {})["faults"] = [{"at_s": 1.0, "kind": "mocap_yaw_flip"}] * (MAX_SIM_FAULTS + 1)
+    assert_one_line_error(write(tmp_path, data), "sim.faults", capsys)

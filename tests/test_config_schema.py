@@ -38,6 +38,8 @@ def base(kind: str) -> dict:
     data = yaml.safe_load(SHIPPED[kind].read_text())
     if kind == "scenario":
         data["robot"] = str(ROBOT)
+        # a rehearsed fault, so that a bad value of one of its fields is the only error in the entry
+        data.setdefault("sim", {})["faults"] = [{"at_s": 1.0, "kind": "leak", "node": 3}]
     return data
 
 

@@ -13,7 +13,7 @@ from mamba_hil.config import yaml_reader
 from mamba_hil.config.errors import ConfigError
 from mamba_hil.config.lab import LabConfig
 from mamba_hil.config.robot import RobotConfig
-from mamba_hil.config.scenario import ScenarioConfig
+from mamba_hil.config.scenario import ScenarioConfig, sim_fault_errors
 
 Model = TypeVar("Model", bound=BaseModel)
 
@@ -133,6 +133,7 @@ class Mission:
     def with_scenario(self, scenario: ScenarioConfig) -> "Mission":
         """The same mission with an edited scenario (obstacle radii resolved again)."""
         obstacles = resolve_obstacles(scenario, self.robot, self.scenario_path)
+        check_sim_faults(scenario, self.robot, self.scenario_path)
         return replace(self, scenario=scenario, obstacles=obstacles)
 
 
@@ -154,6 +155,14 @@ def resolve_obstacles(scenario: ScenarioConfig, robot: RobotConfig, path: Path) 
             raise ConfigError(path, f"obstacles[{k}].r_m", f"must be greater than r_s = {r_s:.3f} m")
         out.append(Obstacle(spec.name or f"obstacle{k}", spec.center, r_s, r_m))
     return tuple(out)
+
+
+def check_sim_faults(scenario: ScenarioConfig, robot: RobotConfig, path: Path) -> None:
+    """The scenario's ``sim.faults`` against its run and robot: the first problem as a ConfigError."""
+    errors = sim_fault_errors(scenario, robot)
+    if errors:
+        field, message = errors[0]
+        raise ConfigError(path, field, message, more=len(errors) - 1)
 
 
 def load_mission(path: Path | str, lab_path: Path | str | None = None) -> Mission:
@@ -178,4 +187,5 @@ def load_mission(path: Path | str, lab_path: Path | str | None = None) -> Missio
             raise
         raise ConfigError(path, "lab", f"lab file {lab_file} not found") from None
     obstacles = resolve_obstacles(scenario, robot, path)
+    check_sim_faults(scenario, robot, path)
     return Mission(path, scenario, robot_path, robot, lab_file, lab, obstacles)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import ipaddress
 import math
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
-from pydantic import AfterValidator, Field, create_model, model_validator
+from pydantic import AfterValidator, Field, ValidationInfo, create_model, field_validator, model_validator
 
 from mamba_hil.config.base import (
     MAX_ITEMS,
@@ -24,7 +24,10 @@ from mamba_hil.config.base import (
     vec2,
     vec3,
 )
-from mamba_vocabulary import Command, FaultKind
+from mamba_vocabulary import Command, FaultKind, SimFaultKind
+
+if TYPE_CHECKING:
+    from mamba_hil.config.robot import RobotConfig
 
 
 MAX_WAYPOINTS = 50_000  # a GPS track or a planner's polyline sampled every few cm (and a file of <= 1 MiB)
@@ -191,6 +194,54 @@ class MocapSim(StrictModel):
     server: QtmServerSim = QtmServerSim()
 
 
+MAX_SIM_FAULTS = MAX_ITEMS
+# The largest |value| per unit of SimFaultKind.unit: an angle offset within a turn, a glitch of up to
+# 1 km (and as many seconds), a fault lasting up to 10 min.
+FAULT_VALUE_LIMITS = {"rad": 2 * math.pi, "m": 1000.0, "s": 600.0}
+
+
+class SimFault(StrictModel):
+    """One fault the plant simulator applies at simulated time ``at_s``: ``node`` for the module kinds,
+    ``value`` in the kind's unit where it takes one (:class:`mamba_vocabulary.SimFaultKind`)."""
+
+    at_s: bounded(0.0, MAX_DURATION_S)
+    kind: Annotated[SimFaultKind, Field(strict=False)]  # its value, as the file spells it
+    node: int | None = Field(default=None, ge=1, le=31, validate_default=True)  # a module's node_id
+    value: bounded(-max(FAULT_VALUE_LIMITS.values()), max(FAULT_VALUE_LIMITS.values())) | None = Field(
+        default=None, validate_default=True)
+
+    @field_validator("node")
+    @classmethod
+    def _node_for_module_kinds(cls, node: int | None, info: ValidationInfo) -> int | None:
+        kind = info.data.get("kind")
+        if kind is None:  # the kind itself is wrong: that is the error
+            return node
+        if kind.target == "module" and node is None:
+            raise ValueError(f"{kind} needs the node (node_id) of the module it acts on")
+        if kind.target != "module" and node is not None:
+            raise ValueError(f"{kind} acts on the {kind.target}, not on a module: no node")
+        return node
+
+    @field_validator("value")
+    @classmethod
+    def _value_of_the_kind(cls, value: float | None, info: ValidationInfo) -> float | None:
+        kind = info.data.get("kind")
+        if kind is None:
+            return value
+        if kind.unit is None:
+            if value is not None:
+                raise ValueError(f"{kind} takes no value")
+            return value
+        if value is None:
+            raise ValueError(f"{kind} needs a value ({kind.unit})")
+        limit = FAULT_VALUE_LIMITS[kind.unit]
+        if kind.unit == "s" and not 0.0 < value <= limit:
+            raise ValueError(f"{kind}: value is a length in s, in (0, {limit:g}]")
+        if kind.unit != "s" and not (value != 0.0 and abs(value) <= limit):
+            raise ValueError(f"{kind}: value ({kind.unit}) must be non-zero and at most {limit:g} in magnitude")
+        return value
+
+
 class SimSpec(StrictModel):
     """The plant simulator's settings for this scenario."""
 
@@ -199,6 +250,36 @@ class SimSpec(StrictModel):
     step_s: bounded(1e-4, 0.1) = 0.01
     current_m_s: vec2(-MAX_SPEED_M_S, MAX_SPEED_M_S) = (0.0, 0.0)
     mocap: MocapSim = MocapSim()
+    faults: list[SimFault] = Field(default=[], max_length=MAX_SIM_FAULTS)  # rehearsed faults (sim_plant.faults)
+
+    @model_validator(mode="after")
+    def _glitch_needs_no_latency(self) -> "SimSpec":
+        # The emulator stamps a frame with the time it is published at, and releases it latency_s later:
+        # a glitched stamp would hold the frames behind it.
+        if self.mocap.latency_s > 0 and any(f.kind is SimFaultKind.MOCAP_GLITCH for f in self.faults):
+            raise ValueError("a mocap_glitch fault needs sim.mocap.latency_s = 0 (the emulator stamps each frame "
+                             "with its capture time, released latency_s later)")
+        return self
+
+
+def sim_fault_errors(scenario: "ScenarioConfig", robot: "RobotConfig") -> list[tuple[str, str]]:
+    """(field, problem) for each ``sim.faults`` entry the run cannot apply: a time beyond the run, a
+    node the robot does not have, a planar fault on a vertical module."""
+    modules = {m.node_id: m for m in robot.modules}
+    errors = []
+    for k, fault in enumerate(scenario.sim.faults):
+        if fault.at_s > scenario.duration_s:
+            errors.append((f"sim.faults[{k}].at_s", f"{fault.at_s:g} s is beyond duration_s = {scenario.duration_s:g} s"))
+        if fault.node is None:
+            continue
+        module = modules.get(fault.node)
+        if module is None:
+            errors.append((f"sim.faults[{k}].node", f"the robot has no module with node_id {fault.node} "
+                                                    f"(it has {sorted(modules)})"))
+        elif fault.kind.horizontal and module.axis != "horizontal":
+            errors.append((f"sim.faults[{k}].node", f"{fault.kind} needs a horizontal module (a planar joint); "
+                                                    f"node {fault.node} is {module.axis}"))
+    return errors
 
 
 Response = Literal[Command.STOP.value, Command.ABORT.value]
