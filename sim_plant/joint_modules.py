@@ -31,14 +31,14 @@ from drivers.joint_protocol import Frame, JointProtocol, Reference, Status
 from mamba_hil.can_wiring import can_channel
 from mamba_hil.config.lab import CanBusSpec
 from mamba_hil.config.robot import Module, ModuleWatchdog, RobotConfig
-from mamba_vocabulary import FaultKind
+from mamba_vocabulary import FaultKind, SimFaultKind
 
 # The faults a module can be given, and the flag of the emulated firmware that each one sets.
-INJECTABLE: dict[FaultKind, str] = {
-    FaultKind.LEAK: "leak",
-    FaultKind.OVER_TEMPERATURE: "hot",
-    FaultKind.MODULE_SILENT: "silent",  # no status frames (it still listens)
-    FaultKind.JOINT_STUCK: "stuck",  # the joint locks; no fault bit: the daemon must see it in the angles
+INJECTABLE: dict[SimFaultKind, str] = {
+    SimFaultKind.LEAK: "leak",
+    SimFaultKind.OVER_TEMPERATURE: "hot",
+    SimFaultKind.SILENT: "silent",  # no status frames (it still listens)
+    SimFaultKind.STUCK: "stuck",  # the joint locks; no fault bit: the daemon must see it in the angles
 }
 OVER_TEMPERATURE_C = 70.0  # the module's own limit
 HOT_C = 80.0  # what an over-temperature injection makes the sensor read
@@ -100,6 +100,7 @@ class _Node:
     hot: bool = False
     silent: bool = False
     stuck: bool = False
+    angle_offset: float = 0.0  # rad added to the reported angle (a slipped encoder)
     applied: tuple[str, float] | None = None  # last (mode, reference) given to the plant
 
 
@@ -131,16 +132,21 @@ class EmulatedModules(CanEndpoint):
         ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in status.signals}
         self._angle_range, self._temperature_range = ranges["Angle"], ranges["Temperature"]
 
-    def inject(self, node_id: int, fault: FaultKind | str) -> None:
-        """Fault injection: one of :data:`INJECTABLE` (a :class:`FaultKind` or its value) on one module."""
+    def inject(self, node_id: int, fault: SimFaultKind | str) -> None:
+        """Fault injection: one of :data:`INJECTABLE` (a :class:`SimFaultKind` or its value) on one module."""
         if fault not in INJECTABLE:
             raise ValueError(f"fault must be one of {[str(k) for k in INJECTABLE]}, not {fault!r}")
-        setattr(self._node(node_id), INJECTABLE[FaultKind(fault)], True)
+        setattr(self._node(node_id), INJECTABLE[SimFaultKind(fault)], True)
+
+    def offset_angle(self, node_id: int, offset_rad: float) -> None:
+        """Fault injection: the module reports its angle ``offset_rad`` off from now on (its servo is unchanged)."""
+        self._node(node_id).angle_offset += offset_rad
 
     def clear(self, node_id: int) -> None:
         """Every injected fault of the module goes away."""
         node = self._node(node_id)
         node.leak = node.hot = node.silent = node.stuck = False
+        node.angle_offset = 0.0
 
     def _node(self, node_id: int) -> _Node:
         if node_id not in self._nodes:
@@ -209,7 +215,7 @@ class EmulatedModules(CanEndpoint):
             node.next_status_k = math.floor((now - self._t0) / self._period) + 1
         if node.silent:
             return
-        angle = float(angles[node.module.joint - 1]) if node.module.axis == "horizontal" else 0.0
+        angle = float(angles[node.module.joint - 1]) + node.angle_offset if node.module.axis == "horizontal" else 0.0
         temperature = HOT_C if node.hot else self.temperature_c
         faults = (self._faults(node, mode, temperature)
                   if node.leak or node.rejected or mode in _FAULT_MODES or temperature > OVER_TEMPERATURE_C
@@ -260,10 +266,11 @@ def run_realtime(
 
     from sim_plant.params import PlantParams
     from sim_plant.plant import Plant
+    from sim_plant.simulated_robot import SimulatedRobot
 
     plant = Plant(PlantParams.from_robot(robot, step_s=step_s))
     plant.reset(cm=(0.0, 0.0), heading=0.0)
-    modules = EmulatedModules(robot, plant, can_spec=can_spec)
+    sim = SimulatedRobot(plant, EmulatedModules(robot, plant, can_spec=can_spec))  # no cameras
     stop = False
 
     def _stop(*_: object) -> None:
@@ -278,15 +285,15 @@ def run_realtime(
     try:
         while not stop and now < duration_s:
             now = time.monotonic() - t0
-            modules.tick(now)
+            sim.tick_modules(now)
             deadline = time.monotonic() + plant_share * tick_s
             while plant.t + step_s <= now and time.monotonic() < deadline:
-                plant.step()
+                sim.step()
             k = max(k + 1, math.floor(now / tick_s) + 1)
             time.sleep(max(0.0, t0 + k * tick_s - time.monotonic()))
     finally:
-        modules.close()
-    return modules.stats, max(0.0, now - plant.t)
+        sim.close()
+    return sim.modules.stats, max(0.0, now - plant.t)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,7 @@
-"""A CAN link that loses frames: a python-can bus wrapping the daemon's end for fault campaigns.
+"""A CAN link that loses frames: a python-can bus wrapping one end of the joint bus (the simulated
+robot's, for the ``can_burst`` and ``can_random`` faults of ``sim.faults``).
 
-``lose(direction)`` decides for each frame, ``"tx"`` (the daemon sending) or ``"rx"`` (the daemon
+``lose(direction)`` decides for each frame, ``"tx"`` (this end sending) or ``"rx"`` (this end
 receiving), whether the wire drops it; a dropped send still succeeds for the sender, as on a real bus
 where a frame lost to a bad connector is simply never acknowledged by the far end.
 """
@@ -14,11 +15,12 @@ import can
 
 
 class LossyBus(can.BusABC):
-    """``bus`` with frames lost on the way; shutting it down shuts ``bus`` down."""
+    """``bus`` with frames lost on the way; shutting it down shuts ``bus`` down if it ``owns_bus``."""
 
-    def __init__(self, bus: can.BusABC, lose: Callable[[str], bool], **kwargs: Any) -> None:
+    def __init__(self, bus: can.BusABC, lose: Callable[[str], bool], *, owns_bus: bool = True, **kwargs: Any) -> None:
         super().__init__(channel=bus.channel_info, **kwargs)
         self.bus = bus
+        self._owns_bus = owns_bus
         self.lose = lose
         self.lost = {"tx": 0, "rx": 0}
         self.channel_info = f"lossy {bus.channel_info}"
@@ -38,4 +40,5 @@ class LossyBus(can.BusABC):
 
     def shutdown(self) -> None:
         super().shutdown()
-        self.bus.shutdown()
+        if self._owns_bus:
+            self.bus.shutdown()

@@ -18,9 +18,7 @@ from mamba_hil import log_channels as ch
 from mamba_hil.config import Mission
 from mamba_hil.precise_sleep import sleep_until
 from mamba_hil.stop_signals import STOP_SIGNALS
-from sim_plant.joint_modules import EmulatedModules
-from sim_plant.plant import Plant
-from sim_plant.qtm_server import QtmServer
+from sim_plant.simulated_robot import SimulatedRobot
 
 LOG = logging.getLogger("sim_plant.realtime")
 
@@ -44,16 +42,16 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
     SIGINT/SIGTERM/SIGHUP are handled only when the sim owns its stop (no ``stop`` given): embedded beside the
     daemon (``mamba-hil run --with-sim``) the signals are the daemon's, whichever task starts first.
     ``live_view`` (:class:`mamba_hil.live_view.LiveView`) gets the mission and the plant's truth.
+    ``bus``: the modules' CAN bus (default: the lab's interface). The scenario's ``sim.faults`` are
+    applied on the way (:class:`sim_plant.simulated_robot.UnsupportedFault` if the bus cannot produce one).
     """
     s = mission.scenario
-    plant = Plant.for_mission(mission)
-    modules = EmulatedModules(mission.robot, plant, bus) if bus is not None else EmulatedModules(
-        mission.robot, plant, can_spec=mission.lab.can)
-    server = QtmServer(mission.lab.qtm, s.sim.mocap, seed=s.seed)
+    robot = SimulatedRobot.for_mission(mission, bus=bus)
+    plant, server = robot.plant, robot.server
     try:
         await server.start()
     except BaseException:
-        modules.close()
+        robot.close()
         raise
     if ready is not None:
         ready.set()
@@ -76,6 +74,7 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
         live_view.write(ch.MISSION, ch.mission_message(mission), 0.0)
     start = time.monotonic()
     k = 0
+    robot.capture()  # the first frame, at t = 0
     try:
         while not stop.is_set() and (duration_s is None or plant.t < duration_s):
             # The capture at plant.t leaves at its moment, as QTM's camera clock sends it; the work for the
@@ -85,20 +84,17 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
             await sleep_until(deadline, FRAME_CLOCK_SPIN_S)
             if time.monotonic() - deadline > period:
                 stats.late_steps += 1
-            server.publish(plant.t, plant.head_marker_pose())
-            stats.frames += 1
+            stats.frames += robot.publish()
             await sleep_until(deadline + hand_over, FRAME_CLOCK_SPIN_S)
-            modules.tick(plant.t)  # the references that came in so far act from this capture on
+            robot.tick_modules(plant.t)  # the references that came in so far act from this capture on
             if live_view is not None:
-                live_view.write(ch.TRUTH, {"t": plant.t, "cm_x": float(plant.cm[0]), "cm_y": float(plant.cm[1]),
-                                           "heading": float(plant.heading),
-                                           "joint_angles": plant.joint_angles().tolist()}, plant.t)
-            plant.step(substeps)
+                live_view.write(ch.TRUTH, robot.truth(plant.t), plant.t)
+            robot.step(substeps)
             k += 1
     finally:
         stats.sim_time_s = plant.t
         for sig in installed:
             loop.remove_signal_handler(sig)
         await server.stop()
-        modules.close()
+        robot.close()
     return stats

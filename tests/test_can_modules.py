@@ -11,7 +11,7 @@ from drivers.joint_bus import JointBus
 from mamba_hil.can_wiring import joint_bus_spec
 from drivers.joint_protocol import DBC_PATH
 from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_vocabulary import FaultKind
+from mamba_vocabulary import FaultKind, SimFaultKind
 from sim_plant.joint_modules import EmulatedModules, plant_command, watchdog_mode
 
 DB = cantools.database.load_file(str(DBC_PATH))
@@ -213,7 +213,7 @@ def test_injected_faults_show_in_the_daemons_status(rig, fault, node, check):
 
 def test_injected_silence_makes_the_module_silent(rig):
     rig.run(0.2, PHI)
-    rig.modules.inject(9, FaultKind.MODULE_SILENT)
+    rig.modules.inject(9, SimFaultKind.SILENT)
     rig.run(0.5, PHI)
     assert rig.daemon.silent_modules(0.3) == [9]
     assert rig.plant.reference[4] == pytest.approx(PHI[4], abs=1e-4)  # it still listens
@@ -224,7 +224,7 @@ def test_injected_silence_makes_the_module_silent(rig):
 
 def test_injected_stuck_joint_stops_following(rig):
     rig.run(0.2, PHI)
-    rig.modules.inject(3, FaultKind.JOINT_STUCK)  # node 3 drives joint 2
+    rig.modules.inject(3, SimFaultKind.STUCK)  # node 3 drives joint 2
     rig.run(0.3, -PHI)
     angles = rig.daemon.joint_angles()
     assert rig.plant.mode[1] == "stuck"
@@ -232,8 +232,21 @@ def test_injected_stuck_joint_stops_following(rig):
     assert np.delete(angles, 1) == pytest.approx(np.delete(-PHI, 1), abs=1e-4)
 
 
+def test_an_angle_offset_shifts_the_reported_angle_not_the_joint(rig):
+    rig.run(0.2, PHI)
+    rig.modules.offset_angle(3, -1.2)  # node 3 drives joint 2
+    rig.run(0.1, PHI)
+    angles = rig.daemon.joint_angles()
+    assert angles[1] == pytest.approx(PHI[1] - 1.2, abs=1e-3)
+    assert rig.plant.joint_angles()[1] == pytest.approx(PHI[1], abs=1e-3)  # the servo tracks on
+    assert np.delete(angles, 1) == pytest.approx(np.delete(PHI, 1), abs=1e-3)
+    rig.modules.clear(3)
+    rig.run(0.1, PHI)
+    assert rig.daemon.joint_angles()[1] == pytest.approx(PHI[1], abs=1e-3)
+
+
 def test_inject_rejects_unknown_faults(rig):
-    for unknown in ("fire", "silence", FaultKind.POSE_TIMEOUT):
+    for unknown in ("fire", "silence", FaultKind.POSE_TIMEOUT, FaultKind.MODULE_SILENT, SimFaultKind.ANGLE_OFFSET):
         with pytest.raises(ValueError):
             rig.modules.inject(1, unknown)
 

@@ -54,7 +54,7 @@ class OrderlyStop:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
-    def on_tick(self, t: float, core, _modules) -> None:
+    def on_tick(self, t: float, core, _robot) -> None:
         while self._acted < len(self.signals) and self._acted < 2:
             core.loop.command(Command.STOP if self._acted == 0 else Command.ABORT, t, origin=self.signals[self._acted])
             self._acted += 1

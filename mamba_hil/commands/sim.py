@@ -8,7 +8,7 @@ import asyncio
 from mamba_hil import live_view, service_log
 from mamba_hil.arguments import RUN_SECONDS
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
-from mamba_hil.commands.startup import can_unavailable, check_resolvable, port_unavailable
+from mamba_hil.commands.startup import StartupError, can_unavailable, check_resolvable, port_unavailable
 from mamba_hil.config import Mission
 
 
@@ -36,6 +36,7 @@ async def _serve(mission: Mission, duration_s: float | None, view=None):
 
 def run(args: argparse.Namespace) -> int:
     from drivers.can_endpoint import CanBusError
+    from sim_plant.simulated_robot import UnsupportedFault
 
     service_log.setup(args.log_level)
     mission = mission_from_args(args)
@@ -46,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
         stats = asyncio.run(_serve(mission, args.duration_s, view))
     except CanBusError as exc:
         raise can_unavailable(exc) from None
+    except UnsupportedFault as exc:
+        raise StartupError(f"{mission.scenario_path}: {exc}") from None
     finally:
         if view is not None:
             view.close()

@@ -26,10 +26,7 @@ from mamba_hil.runners.run_loop import Tick, drive
 from mamba_hil.summary import RunSummary
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS, TimeBase
 from mamba_vocabulary import Stop, StopReason
-from sim_plant.joint_modules import EmulatedModules
-from sim_plant.lossy_bus import LossyBus
-from sim_plant.plant import Plant
-from sim_plant.qtm_server import QtmServer
+from sim_plant.simulated_robot import SimulatedRobot
 
 SETTLE_YIELDS = 3  # event-loop turns without a new pose before a tick's poses count as delivered
 
@@ -59,25 +56,20 @@ class LockstepClock:
     emulated modules answer and ``after_tick`` runs. With ``realtime`` each tick also waits for the wall
     clock."""
 
-    def __init__(self, mission: Mission, plant: Plant, server: QtmServer, modules: EmulatedModules,
-                 poses_received: Callable[[], int], *, realtime: bool = False,
-                 pose_fault: Callable[[float, tuple], tuple | None] | None = None,
-                 mocap_delay: Callable[[float], float] | None = None) -> None:
+    def __init__(self, mission: Mission, robot: SimulatedRobot, poses_received: Callable[[], int], *,
+                 realtime: bool = False) -> None:
         s = mission.scenario
         self.period = 1.0 / s.control.rate_hz
         self.t = 0.0
         self.ticks = 0
         self.before_tick: Callable[[float], None] | None = None
         self.after_tick: Callable[[float], None] | None = None
-        self._plant, self._server, self._modules = plant, server, modules
+        self._robot = robot
         self._poses_received = poses_received
-        self._substeps = max(1, int(round(self.period / plant.params.step_s)))
-        self._capture_period = 1.0 / s.sim.mocap.capture_rate_hz
-        self._next_capture = 0.0
+        self._substeps = max(1, int(round(self.period / robot.plant.params.step_s)))
         self._streamed = 0  # the server's packets_streamed at the last delivery
         self._realtime = realtime
         self._wall0: float | None = None
-        self._pose_fault, self._mocap_delay = pose_fault, mocap_delay
 
     def __call__(self) -> float:
         """The clock callable of the daemon's components."""
@@ -91,18 +83,13 @@ class LockstepClock:
             if self._wall0 is None:
                 self._wall0 = time.perf_counter()
             await asyncio.sleep(max(0.0, self._wall0 + self.t - time.perf_counter()))
-        plant = self._plant
-        for _ in range(self._substeps):
-            plant.step()
-            while plant.t + 1e-9 >= self._next_capture:
-                pose = plant.head_marker_pose()
-                self._server.publish(plant.t, pose if self._pose_fault is None else self._pose_fault(plant.t, pose),
-                                     0.0 if self._mocap_delay is None else self._mocap_delay(plant.t))
-                self._next_capture += self._capture_period
+        self._robot.step(self._substeps)
+        self._robot.publish()
         self.t = self.ticks * self.period + self.period
-        if self._server.packets_streamed != self._streamed:  # poses on their way: let them arrive
-            self._streamed = self._server.packets_streamed
-            await self._server.drain()
+        server = self._robot.server
+        if server.packets_streamed != self._streamed:  # poses on their way: let them arrive
+            self._streamed = server.packets_streamed
+            await server.drain()
             await _deliver(self._poses_received)
         else:  # nothing sent since the last delivery: one turn for whatever else the event loop has
             await asyncio.sleep(0)
@@ -111,7 +98,7 @@ class LockstepClock:
         return Tick(self.t, self.period)
 
     def ticked(self, tick: Tick) -> None:
-        self._modules.tick(tick.t)
+        self._robot.tick_modules(tick.t)
         if self.after_tick is not None:
             self.after_tick(tick.t)
         self.ticks += 1
@@ -126,18 +113,13 @@ async def field_run(
     *,
     realtime: bool = False,
     progress: Callable[[float], None] | None = None,
-    on_tick: Callable[[float, DaemonCore, EmulatedModules], None] | None = None,
-    pose_fault: Callable[[float, tuple], tuple | None] | None = None,
-    mocap_delay: Callable[[float], float] | None = None,
-    frame_loss: Callable[[float, str], bool] | None = None,
+    on_tick: Callable[[float, DaemonCore, SimulatedRobot], None] | None = None,
     live_view=None,
 ) -> FieldRunResult:
     """Run the mission to its end.
 
-    Fault injection: ``on_tick(t, core, modules)`` runs before each daemon tick (e.g.
-    ``modules.inject(node, "leak")``); ``pose_fault(t, pose)`` rewrites what the cameras see before
-    the QTM emulator encodes it (None = body lost); ``mocap_delay(t)`` adds latency (s) to the frame
-    captured at t; ``frame_loss(t, "tx" | "rx")`` loses a CAN frame the daemon sends or would receive.
+    The scenario's ``sim.faults`` are applied by the simulated robot (:mod:`sim_plant.simulated_robot`).
+    ``on_tick(t, core, robot)`` runs before each daemon tick (an operator's command, say).
     ``live_view`` (:class:`mamba_hil.live_view.LiveView`) streams the run. Log times start at the
     fixed lockstep epoch, in ``realtime`` at the wall clock.
     """
@@ -147,20 +129,17 @@ async def field_run(
 
     s = mission.scenario
     qtm_spec = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})  # loopback, a free port
-    plant = Plant.for_mission(mission)
     channel = f"mamba-hil-{uuid.uuid4().hex[:8]}"
     sim_bus = can.Bus(interface="inprocess", channel=channel)
     daemon_bus = can.Bus(interface="inprocess", channel=channel)
-    modules = EmulatedModules(mission.robot, plant, bus=sim_bus)
     # This run's own emulator, on a free loopback port: nobody is to discover it, and runs side by side
     # (sweeps, fault campaigns, the test suite's workers) would each try to bind the discovery port.
     private = s.sim.mocap.model_copy(update={"server": s.sim.mocap.server.model_copy(update={"discovery_port": None})})
-    server = QtmServer(qtm_spec, private, seed=s.seed)
+    robot = SimulatedRobot.for_mission(mission, bus=sim_bus, qtm_spec=qtm_spec, mocap_sim=private)
+    plant, server = robot.plant, robot.server
     received = {"n": 0}
-    clock = LockstepClock(mission, plant, server, modules, lambda: received["n"], realtime=realtime,
-                          pose_fault=pose_fault, mocap_delay=mocap_delay)
-    daemon_end = daemon_bus if frame_loss is None else LossyBus(daemon_bus, lambda way: frame_loss(clock.t, way))
-    joint_bus = JointBus(joint_bus_spec(mission.robot), bus=daemon_end, clock=clock)
+    clock = LockstepClock(mission, robot, lambda: received["n"], realtime=realtime)
+    joint_bus = JointBus(joint_bus_spec(mission.robot), bus=daemon_bus, clock=clock)
     base = TimeBase(time.time_ns() if realtime else LOCKSTEP_START_EPOCH_NS, clock)
     start_s = base.start_epoch_ns * 1e-9
     # Frames stamped with the log's Unix time of the simulated moment: the capture writes them unchanged.
@@ -173,14 +152,13 @@ async def field_run(
         if not plant.is_finite():  # a step too long for the stiffest mode: stop at once, named
             core.loop.fail(t, Stop(StopReason.PLANT_NON_FINITE, f"after {plant.t:.3f} s"))
         if on_tick is not None:
-            on_tick(t, core, modules)
+            on_tick(t, core, robot)
         joint_bus.poll()  # what the real-time clock does while it waits for the deadline
 
     def after_tick(t: float) -> None:
         if core.loop.lifecycle.active:
             truth.add(t, plant.cm, core.loop.last_step)
-        core.outputs.write(ch.TRUTH, {"t": t, "cm_x": float(plant.cm[0]), "cm_y": float(plant.cm[1]),
-                                      "heading": float(plant.heading), "joint_angles": plant.joint_angles().tolist()}, t)
+        core.outputs.write(ch.TRUTH, robot.truth(t), t)
         if progress is not None and clock.ticks % progress_every == 0:
             progress(t)
 
@@ -208,11 +186,10 @@ async def field_run(
             "wall_time_s": round(wall, 3),
             "sim_wall_ratio": round(clock.t / wall, 2) if wall > 0 else None,
             "mocap": vars(mocap.stats),
-            "modules": vars(modules.stats),
-            **({"can_frames_lost": daemon_end.lost} if isinstance(daemon_end, LossyBus) else {}),
+            **robot.stats(),
         })
-        modules.close()
+        robot.close()
         joint_bus.close()
         sim_bus.shutdown()
-        daemon_end.shutdown()  # a LossyBus shuts its bus down with it
+        daemon_bus.shutdown()
     return FieldRunResult(core.run_dir, summary)

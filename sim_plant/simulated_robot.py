@@ -1,0 +1,170 @@
+"""The simulated robot as one block: the plant, the emulated joint modules on the CAN bus, the emulated
+QTM server and the scenario's rehearsed faults (``sim.faults``, :mod:`sim_plant.faults`).
+
+Whatever clock drives it (the lockstep field run's simulated one, ``mamba-hil sim`` and
+``mamba-hil run --with-sim`` on the wall clock, the modules-only HIL rig), the robot moves on in
+the same two halves of each moment:
+
+* :meth:`SimulatedRobot.tick_modules` at ``t``: the faults due at ``t`` are applied to the modules
+  (or the bus), then the modules read what the bus brought, command their servos and send status;
+* :meth:`SimulatedRobot.step`: the plant integrates on; each camera capture falling due on the way
+  is taken (with the mocap faults applied) and queued, and :meth:`SimulatedRobot.publish` hands the
+  queued frames to the QTM emulator: at once in lockstep, at the capture's moment in real time.
+
+So stepping, capturing, fault injection and the ``/truth`` message exist once, here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import can
+
+from drivers.can_endpoint import open_bus
+from drivers.inprocess_bus import InProcessBus
+from mamba_hil.can_wiring import can_channel
+from mamba_hil.config import Mission
+from mamba_hil.config.lab import QtmSpec
+from mamba_hil.config.scenario import MocapSim, SimFault
+from mamba_vocabulary import SimFaultKind
+from sim_plant.faults import Capture, FaultSchedule, loses_frames
+from sim_plant.joint_modules import EmulatedModules
+from sim_plant.lossy_bus import LossyBus
+from sim_plant.plant import Plant
+from sim_plant.qtm_server import QtmServer
+
+
+def _stream_divisor(capture_rate_hz: float, stream_rate_hz: float) -> int:
+    """Every how many capture frames the daemon's stream carries one: its driver asks for
+    ``frequency:<whole Hz>``, which the emulator (as QTM) turns into a divisor of the capture rate."""
+    return max(1, round(capture_rate_hz / max(1, round(stream_rate_hz))))
+
+
+class UnsupportedFault(ValueError):
+    """A scheduled fault that this robot's bus or cameras cannot produce (one line, naming it)."""
+
+
+class SimulatedRobot:
+    """``plant`` with ``modules`` on it, seen by ``server`` (None: no cameras) at ``capture_rate_hz``,
+    with ``faults`` applied. ``stream_divisor``: the daemon's stream carries every that many frames
+    (a glitch hits one it gets). ``bus_channel``: the in-process CAN channel of the modules (bus-off).
+
+    Use :meth:`for_mission` to build one from a mission; the robot owns what it was given and
+    :meth:`close` releases it (the QTM server is started and stopped by its caller, being async).
+    """
+
+    def __init__(self, plant: Plant, modules: EmulatedModules, server: QtmServer | None = None, *,
+                 capture_rate_hz: float = 100.0, stream_divisor: int = 1, faults: Sequence[SimFault] = (), seed: int = 0,
+                 bus_channel: str | None = None, lossy: LossyBus | None = None, owned_bus: can.BusABC | None = None) -> None:
+        self.plant, self.modules, self.server = plant, modules, server
+        self.schedule = FaultSchedule(faults, seed)
+        mocap = [f.kind for f in faults if f.kind.target == "mocap"]
+        if mocap and server is None:
+            raise UnsupportedFault(f"sim.faults: {mocap[0]} needs the QTM emulator, which this simulated robot has not")
+        if SimFaultKind.BUS_OFF in self.schedule.kinds:
+            if bus_channel is None:
+                raise UnsupportedFault("sim.faults: bus_off needs the in-process CAN bus (lockstep, run --with-sim): "
+                                       "a SocketCAN interface does not go bus-off on request")
+            from drivers.inprocess_bus import inject_bus_off  # the canbus branch's model of a controller
+            self._inject_bus_off = inject_bus_off
+        if loses_frames(faults):
+            if lossy is None:
+                raise UnsupportedFault("sim.faults: CAN frame loss needs the modules' end of the bus to be a LossyBus")
+            lossy.lose = lambda way: self.schedule.lose_frame(self.plant.t)
+        self._bus_channel = bus_channel
+        self._lossy, self._owned_bus = lossy, owned_bus
+        self._capture_period = 1.0 / capture_rate_hz
+        self._next_capture = 0.0
+        self._stream_divisor = stream_divisor
+        self._frame = 0  # the QTM frame number of the last capture (as the emulator numbers them)
+        self._queued: list[Capture] = []
+
+    @classmethod
+    def for_mission(cls, mission: Mission, *, bus: can.BusABC | None = None, qtm_spec: QtmSpec | None = None,
+                    mocap_sim: MocapSim | None = None) -> "SimulatedRobot":
+        """The mission's robot on ``bus`` (default: the lab's CAN interface, opened here), served by a
+        QTM emulator of ``qtm_spec`` and ``mocap_sim`` (default: the lab's and the scenario's)."""
+        s = mission.scenario
+        mocap_sim = mocap_sim or s.sim.mocap
+        qtm_spec = qtm_spec or mission.lab.qtm
+        plant = Plant.for_mission(mission)
+        owned = None
+        if bus is None:
+            bus = owned = open_bus(can_channel(mission.lab.can))
+        lossy = LossyBus(bus, lambda way: False, owns_bus=False) if loses_frames(s.sim.faults) else None
+        try:
+            modules = EmulatedModules(mission.robot, plant, bus=lossy or bus)
+            server = QtmServer(qtm_spec, mocap_sim, seed=s.seed)
+            return cls(plant, modules, server, capture_rate_hz=mocap_sim.capture_rate_hz,
+                       stream_divisor=_stream_divisor(mocap_sim.capture_rate_hz, qtm_spec.stream_rate_hz),
+                       faults=s.sim.faults,
+                       seed=s.seed, bus_channel=bus.channel_id if isinstance(bus, InProcessBus) else None,
+                       lossy=lossy, owned_bus=owned)
+        except BaseException:
+            for end in (lossy, owned):
+                if end is not None:
+                    end.shutdown()
+            raise
+
+    # --- the CAN side ---------------------------------------------------------------------
+
+    def tick_modules(self, t: float) -> None:
+        """The faults due at ``t``, then the modules' tick: references in, servo commands, status out."""
+        for fault in self.schedule.due(t):
+            if fault.kind is SimFaultKind.BUS_OFF:
+                self._inject_bus_off(self._bus_channel, fault.value)
+            elif fault.kind is SimFaultKind.ANGLE_OFFSET:
+                self.modules.offset_angle(fault.node, fault.value)
+            else:
+                self.modules.inject(fault.node, fault.kind)
+        self.modules.tick(t)
+
+    # --- the plant and the cameras --------------------------------------------------------
+
+    def step(self, n: int = 1) -> None:
+        """``n`` plant steps, each followed by the captures due at its end (queued for :meth:`publish`)."""
+        plant = self.plant
+        for _ in range(n):
+            plant.step()
+            self.capture()
+
+    def capture(self) -> None:
+        """Queue every capture due at the plant's time (none without cameras)."""
+        if self.server is None:
+            return
+        plant = self.plant
+        while plant.t + 1e-9 >= self._next_capture:
+            frame = self.schedule.capture(plant.t, plant.head_marker_pose(),
+                                          streamed=(self._frame + 1) % self._stream_divisor == 0)
+            if frame.new_measurement:  # numbered afresh from this frame on: a glitch due with it waits
+                self._frame = 0
+            self._frame += 1
+            self._queued.append(frame)
+            self._next_capture += self._capture_period
+
+    def publish(self) -> int:
+        """Hand the queued captures to the QTM emulator, in capture order; how many."""
+        queued, self._queued = self._queued, []
+        server = self.server
+        for frame in queued:
+            if frame.new_measurement:
+                server.new_measurement()
+            server.publish(frame.t, frame.pose, frame.extra_latency_s)
+        return len(queued)
+
+    def truth(self, t: float) -> dict:
+        """The ``/truth`` message at ``t``: the plant's true CM, heading and joint angles."""
+        plant = self.plant
+        return {"t": t, "cm_x": float(plant.cm[0]), "cm_y": float(plant.cm[1]), "heading": float(plant.heading),
+                "joint_angles": plant.joint_angles().tolist()}
+
+    def stats(self) -> dict:
+        """The modules' counters, and the CAN frames the faults lost (``tx``: the modules', ``rx``: to them)."""
+        return {"modules": vars(self.modules.stats),
+                **({"can_frames_lost": dict(self._lossy.lost)} if self._lossy is not None else {})}
+
+    def close(self) -> None:
+        self.modules.close()
+        for end in (self._lossy, self._owned_bus):
+            if end is not None:
+                end.shutdown()
