@@ -9,6 +9,8 @@ import pytest
 import log_digest
 from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
+from mamba_hil.config.scenario import SimFault
+from mamba_hil.runners.fault_campaign import with_faults
 from mamba_hil.runners.lockstep import field_run
 from run_support import LAB_RUNS, LAB_SCENARIOS
 
@@ -108,14 +110,10 @@ T_FAULT = 12.0
 
 
 def run_with_module_fault(tmp_path, node, fault):
-    """A 40 s fig7 run in which module ``node`` gets ``fault`` at T_FAULT."""
-    mission = short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 40.0)
-
-    def inject(t, core, modules):
-        if abs(t - T_FAULT) < 1e-9:
-            modules.inject(node, fault)
-
-    result = asyncio.run(field_run(mission, tmp_path, on_tick=inject))
+    """A 40 s fig7 run in which module ``node`` gets ``fault`` at T_FAULT (the scenario's sim.faults)."""
+    mission = with_faults(short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 40.0),
+                         SimFault(at_s=T_FAULT, kind=fault, node=node))
+    result = asyncio.run(field_run(mission, tmp_path))
     return mission, runlog.load(result.run_dir)
 
 
@@ -132,7 +130,7 @@ def test_a_leak_mid_run_aborts_within_a_tick_and_is_logged(tmp_path):
 
 
 def test_a_silent_module_stops_in_order_within_the_module_timeout(tmp_path):
-    mission, log = run_with_module_fault(tmp_path, 8, "module_silent")
+    mission, log = run_with_module_fault(tmp_path, 8, "silent")
     t_fault = T_FAULT
     states = log.channel("/state")
     stopping = next(m for m in states if m["state"] == "stopping")
@@ -146,10 +144,11 @@ def test_a_silent_module_stops_in_order_within_the_module_timeout(tmp_path):
 
 def test_a_pose_dropout_holds_straight_then_stops(tmp_path):
     """The mocap loses the body (QTM sends NaN) for good from t = 12 s."""
-    mission = short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 40.0)
     t_fault = 12.0
+    mission = with_faults(short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 40.0),
+                         SimFault(at_s=t_fault, kind="pose_dropout", value=40.0 - t_fault))
     c = mission.scenario.control
-    result = asyncio.run(field_run(mission, tmp_path, pose_fault=lambda t, pose: None if t >= t_fault else pose))
+    result = asyncio.run(field_run(mission, tmp_path))
     log = runlog.load(result.run_dir)
     warn = next(f for f in log.channel("/faults") if f["kind"] == "pose_timeout")
     stopping = next(m for m in log.channel("/state") if m["state"] == "stopping")

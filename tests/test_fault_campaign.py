@@ -8,11 +8,11 @@ The full size is ``tools/fault-campaign``; the figures are in docs/safety.md.
 import pytest
 
 from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_vocabulary import FaultKind
+from mamba_hil.config.scenario import SimFault
 from mamba_vocabulary import Mode
+from mamba_vocabulary import SimFaultKind as K
 from mamba_hil.runners.fault_campaign import (
     KINDS,
-    Fault,
     campaign,
     covering_seeds,
     draw_fault,
@@ -31,17 +31,21 @@ def mission():
     return m.with_scenario(m.scenario.model_copy(update={"duration_s": 40.0}))
 
 
+def Fault(kind, at_s, node=None, length_s=None):
+    return SimFault(at_s=at_s, kind=kind, node=node, value=length_s)
+
+
 def test_expected_outcomes_follow_the_configured_timeouts(mission):
     c, w = mission.scenario.control, mission.robot.module_watchdog
-    for kind in ("pose_dropout", "latency_spike"):
+    for kind in (K.POSE_DROPOUT, K.LATENCY_SPIKE):
         assert expected_outcome(Fault(kind, 10.0, length_s=0.2), mission).outcome == "running"
         assert expected_outcome(Fault(kind, 10.0, length_s=1.0), mission).bound_s == c.pose_timeout_s
         assert expected_outcome(Fault(kind, 10.0, length_s=5.0), mission).outcome == "stopping"
-    assert expected_outcome(Fault("leak", 10.0, node=3), mission).outcome == "aborted"
-    assert expected_outcome(Fault(FaultKind.MODULE_SILENT, 10.0, node=3), mission).logged == {"module_silent"}
-    assert expected_outcome(Fault(FaultKind.JOINT_STUCK, 10.0, node=3), mission).bound_s > c.stuck_joint.window_s
-    assert expected_outcome(Fault("can_burst", 10.0, length_s=0.5 * w.reference_timeout_s), mission).outcome == "running"
-    burst = expected_outcome(Fault("can_burst", 10.0, length_s=2 * c.module_timeout_s), mission)
+    assert expected_outcome(Fault(K.LEAK, 10.0, node=3), mission).outcome == "aborted"
+    assert expected_outcome(Fault(K.SILENT, 10.0, node=3), mission).logged == {"module_silent"}
+    assert expected_outcome(Fault(K.STUCK, 10.0, node=3), mission).bound_s > c.stuck_joint.window_s
+    assert expected_outcome(Fault(K.CAN_BURST, 10.0, length_s=0.5 * w.reference_timeout_s), mission).outcome == "running"
+    burst = expected_outcome(Fault(K.CAN_BURST, 10.0, length_s=2 * c.module_timeout_s), mission)
     assert burst.outcome == "stopping" and c.module_timeout_s < burst.bound_s < 2 * c.module_timeout_s
 
 
@@ -49,8 +53,8 @@ def test_every_kind_is_drawn_and_stuck_joints_are_horizontal(mission):
     faults = [draw_fault(seed, mission, 6.0, 10.0) for seed in range(3 * len(KINDS))]
     assert {f.kind for f in faults} == set(KINDS)
     horizontal = {m.node_id for m in mission.robot.horizontal_modules()}
-    assert all(f.node in horizontal for f in faults if f.kind == FaultKind.JOINT_STUCK)
-    assert all(6.0 <= f.t <= 10.0 for f in faults)
+    assert all(f.node in horizontal for f in faults if f.kind is K.STUCK)
+    assert all(6.0 <= f.at_s <= 10.0 for f in faults)
 
 
 def test_covering_seeds_run_every_kind_with_every_length_inside_mode2(mission):
@@ -58,10 +62,10 @@ def test_covering_seeds_run_every_kind_with_every_length_inside_mode2(mission):
     t_in, t_out = mode2_span(mission)
     assert t_in < window[0] < window[1] < t_out
     faults = [draw_fault(seed, mission, *window) for seed in covering_seeds(mission)]
-    rows = {(f.kind, f.length_s) for f in faults}
+    rows = {(f.kind, f.value) for f in faults}
     assert len(rows) == len(faults) == sum(len(fault_lengths(k, mission)) for k in KINDS)
     assert {("can_burst", 0.1), ("can_burst", 0.6)} <= {(k, round(x, 6)) for k, x in rows if x is not None}
-    assert all(window[0] <= f.t <= window[1] for f in faults)
+    assert all(window[0] <= f.at_s <= window[1] for f in faults)
 
 
 def test_a_reduced_campaign_has_no_violation(mission):

@@ -1,7 +1,8 @@
 """Lockstep fault campaigns: many seeded runs, one injected fault each, every outcome checked.
 
 Each run is the field run of :mod:`mamba_hil.runners.lockstep` (real drivers, lockstep) on a scenario, with one
-fault while the robot avoids the obstacle: the fault starts inside Mode 2, whose span is taken from a
+fault while the robot avoids the obstacle, given to the run as its scenario's one ``sim.faults`` entry
+(:class:`mamba_hil.config.scenario.SimFault`: the simulated robot applies it as it applies a rehearsal's): the fault starts inside Mode 2, whose span is taken from a
 fault-free closed loop of the same mission (the daemon's control loop on the plant) and checked in each
 run's own log. The kind cycles with the seed (any ``len(KINDS)`` consecutive seeds cover every kind), the
 length with the seed's round (``seed // len(KINDS)``: :func:`covering_seeds` runs every kind with every
@@ -10,8 +11,8 @@ cluster (:mod:`mamba_hil.sweep.cluster`). The kinds:
 
 * ``pose_dropout``: the head body is lost for a length on either side of both pose timeouts;
 * ``latency_spike``: the mocap stream stalls for such a length, then delivers the frames late;
-* ``leak``, ``over_temperature``, ``module_silent``: a module fault (emulated firmware: fault bits, no status);
-* ``joint_stuck``: a horizontal joint locks (no fault bit: the daemon must see it in the measured angles);
+* ``leak``, ``over_temperature``, ``silent``: a module fault (emulated firmware: fault bits, no status);
+* ``stuck``: a horizontal joint locks (no fault bit: the daemon must see it in the measured angles);
 * ``can_burst``: every CAN frame lost, both ways, for a length around the modules' reference timeout
   and the daemon's module timeout;
 * ``can_random``: a fifth of the CAN frames lost at random for ten seconds.
@@ -35,29 +36,22 @@ import numpy as np
 
 from mamba_hil import runlog
 from mamba_hil.config import Mission
+from mamba_hil.config.scenario import SimFault
 from mamba_hil.runners.dynamic import run_closed_loop
 from mamba_hil.runners.lockstep import field_run
 from mamba_hil.sweep.cluster import dask_client
 from mamba_vocabulary import FaultKind, Mode, StopReason
+from mamba_vocabulary import SimFaultKind as K
 from sim_plant.joint_modules import INJECTABLE
 
-POSE_FAULTS = ("pose_dropout", "latency_spike")
-MODULE_FAULTS = tuple(INJECTABLE)  # what the daemon logs on /faults is the injected kind itself
-BUS_FAULTS = ("can_burst", "can_random")
+POSE_FAULTS = (K.POSE_DROPOUT, K.LATENCY_SPIKE)
+MODULE_FAULTS = tuple(INJECTABLE)  # the daemon logs each on /faults as its kind's reported_as
+BUS_FAULTS = (K.CAN_BURST, K.CAN_RANDOM)
 KINDS = (*POSE_FAULTS, *MODULE_FAULTS, *BUS_FAULTS)
-RANDOM_LOSS = 0.2  # can_random: the fraction of frames lost
 RANDOM_LOSS_S = 10.0
 TICK_SLACK_S = 0.05  # the outcome's time is read at control ticks (20 ms) and status frames
 MODE2_MARGIN_S = 1.0  # a fault starts this far inside the fault-free run's Mode 2 span (the lockstep run's
 # mocap and bus delays shift its switches by fractions of a second)
-
-
-@dataclass(frozen=True)
-class Fault:
-    kind: str  # one of KINDS
-    t: float  # s of simulated time
-    node: int | None = None  # module faults
-    length_s: float | None = None  # pose faults, bus faults
 
 
 @dataclass(frozen=True)
@@ -70,7 +64,7 @@ class Expectation:
 @dataclass
 class RunOutcome:
     seed: int
-    fault: Fault
+    fault: SimFault
     expected: str
     observed: str
     delay_s: float | None
@@ -84,15 +78,15 @@ class RunOutcome:
         return not self.violations
 
 
-def fault_lengths(kind: str, mission: Mission) -> tuple[float | None, ...]:
+def fault_lengths(kind: K, mission: Mission) -> tuple[float | None, ...]:
     """The lengths a kind is run with (the rows of docs/safety.md's campaign table); (None,) for the module faults."""
     c, r = mission.scenario.control, mission.robot
     if kind in POSE_FAULTS:  # on both sides of both timeouts
         return (0.5 * c.pose_timeout_s, 1.5 * c.pose_timeout_s, 0.9 * c.pose_lost_timeout_s, 1.5 * c.pose_lost_timeout_s)
-    if kind == "can_burst":  # below the modules' reference timeout, between it and the module timeout, beyond
+    if kind is K.CAN_BURST:  # below the modules' reference timeout, between it and the module timeout, beyond
         ref_timeout = r.module_watchdog.reference_timeout_s
         return (0.5 * ref_timeout, 0.5 * (ref_timeout + c.module_timeout_s), 2.0 * c.module_timeout_s)
-    if kind == "can_random":
+    if kind is K.CAN_RANDOM:
         return (RANDOM_LOSS_S,)
     return (None,)
 
@@ -102,7 +96,7 @@ def covering_seeds(mission: Mission) -> list[int]:
     return sorted(k + len(KINDS) * i for k, kind in enumerate(KINDS) for i in range(len(fault_lengths(kind, mission))))
 
 
-def draw_fault(seed: int, mission: Mission, t_start: float, t_end: float) -> Fault:
+def draw_fault(seed: int, mission: Mission, t_start: float, t_end: float) -> SimFault:
     rng = np.random.default_rng(seed)
     r = mission.robot
     kind = KINDS[seed % len(KINDS)]
@@ -110,78 +104,63 @@ def draw_fault(seed: int, mission: Mission, t_start: float, t_end: float) -> Fau
     lengths = fault_lengths(kind, mission)
     length = lengths[(seed // len(KINDS)) % len(lengths)]
     if length is not None:
-        return Fault(kind, t, length_s=float(length))
-    modules = r.horizontal_modules() if kind == FaultKind.JOINT_STUCK else r.modules  # a vertical joint has nothing to lock
-    return Fault(kind, t, node=int(rng.choice([m.node_id for m in modules])))
+        return SimFault(at_s=t, kind=kind, value=float(length))
+    modules = r.horizontal_modules() if kind.horizontal else r.modules  # a vertical joint has nothing to lock
+    return SimFault(at_s=t, kind=kind, node=int(rng.choice([m.node_id for m in modules])))
 
 
-def expected_outcome(fault: Fault, mission: Mission) -> Expectation:
+def expected_outcome(fault: SimFault, mission: Mission) -> Expectation:
     c, r = mission.scenario.control, mission.robot
     status_period = 1.0 / r.can.status_rate_hz
     if fault.kind in POSE_FAULTS:
-        if fault.length_s >= c.pose_lost_timeout_s:
+        if fault.value >= c.pose_lost_timeout_s:
             return Expectation("stopping", c.pose_lost_timeout_s, frozenset({FaultKind.POSE_TIMEOUT}))
-        if fault.length_s >= c.pose_timeout_s:
+        if fault.value >= c.pose_timeout_s:
             return Expectation("pose_timeout", c.pose_timeout_s, frozenset({FaultKind.POSE_TIMEOUT}))
         return Expectation("running", None)
-    if fault.kind == "can_random":
+    if fault.kind is K.CAN_RANDOM:
         return Expectation("running", None)
-    if fault.kind == "can_burst":
-        ref_timeout = r.module_watchdog.reference_timeout_s
-        if fault.length_s < ref_timeout:
+    if fault.kind is K.CAN_BURST:
+        if fault.value < c.module_timeout_s:
+            # Beyond reference_timeout_s the modules hold and flag it, but each status they send in the burst
+            # is lost with it, and the first reference after it reaches them before their next status.
             return Expectation("running", None)
-        # Silence shows first if the burst outlasts the module timeout; else the modules' reference
-        # timeout bit, in the first status frame through after the burst.
-        detected = min(c.module_timeout_s, fault.length_s)
-        return Expectation("stopping", detected + 2 * status_period, frozenset({FaultKind.MODULE_SILENT, FaultKind.REFERENCE_TIMEOUT}))
-    response = getattr(c.fault_response, fault.kind)
-    delay = {FaultKind.MODULE_SILENT: c.module_timeout_s, FaultKind.JOINT_STUCK: c.stuck_joint.window_s}.get(fault.kind, 0.0)
+        return Expectation("stopping", c.module_timeout_s + 2 * status_period,
+                           frozenset({FaultKind.MODULE_SILENT, FaultKind.REFERENCE_TIMEOUT}))
+    reported = fault.kind.reported_as
+    response = getattr(c.fault_response, reported)
+    delay = {FaultKind.MODULE_SILENT: c.module_timeout_s, FaultKind.JOINT_STUCK: c.stuck_joint.window_s}.get(reported, 0.0)
     state = "aborted" if response == "abort" else "stopping"
-    return Expectation(state, delay + 2 * status_period, frozenset({fault.kind}))
+    return Expectation(state, delay + 2 * status_period, frozenset({reported}))
 
 
-def observe(log: runlog.RunLog, fault: Fault) -> tuple[str, float | None]:
+def observe(log: runlog.RunLog, fault: SimFault) -> tuple[str, float | None]:
     """The first reaction after the fault, and its delay (measured from the last valid pose for pose faults)."""
     states = [m for m in log.channel("/state")
-              if m["t"] >= fault.t and not ("stop" in m and StopReason(m["stop"]).mission_end)]
+              if m["t"] >= fault.at_s and not ("stop" in m and StopReason(m["stop"]).mission_end)]
     if fault.kind in POSE_FAULTS:
         # The daemon's timeouts run from the last valid pose it received; one captured just before the
-        # fault may arrive (be logged) a tick after fault.t, so look for it before the reaction itself.
+        # fault may arrive (be logged) a tick after fault.at_s, so look for it before the reaction itself.
         def since_last_valid(t: float) -> float:
-            return t - max((m["t"] for m in log.channel("/pose") if m["valid"] and m["t"] <= t), default=fault.t)
+            return t - max((m["t"] for m in log.channel("/pose") if m["valid"] and m["t"] <= t), default=fault.at_s)
 
         stopping = next((m for m in states if m["state"] == "stopping" and m.get("stop") == StopReason.POSE_LOST), None)
         if stopping is not None:
             return "stopping", since_last_valid(stopping["t"])
-        warn = next((f for f in log.channel("/faults") if f["kind"] == FaultKind.POSE_TIMEOUT and f["t"] >= fault.t), None)
+        warn = next((f for f in log.channel("/faults") if f["kind"] == FaultKind.POSE_TIMEOUT and f["t"] >= fault.at_s), None)
         if warn is not None:
             return "pose_timeout", since_last_valid(warn["t"])
         return "running", None
     reaction = next((m for m in states if m["state"] in ("stopping", "aborted")), None)
     if reaction is None:
         return "running", None
-    return reaction["state"], reaction["t"] - fault.t
+    return reaction["state"], reaction["t"] - fault.at_s
 
 
-def _injectors(fault: Fault, mission: Mission, seed: int) -> dict:
-    """The field_run hooks that put ``fault`` on the plant, the mocap or the bus."""
-    half_tick = 0.5 / mission.scenario.control.rate_hz
-    end = fault.t + (fault.length_s or 0.0)
-    hooks: dict = {}
-    if fault.node is not None:
-        def on_tick(t: float, core, modules) -> None:
-            if abs(t - fault.t) < half_tick:
-                modules.inject(fault.node, fault.kind)
-        hooks["on_tick"] = on_tick
-    elif fault.kind == "pose_dropout":
-        hooks["pose_fault"] = lambda t, pose: None if fault.t <= t < end else pose
-    elif fault.kind == "latency_spike":  # every frame captured in the stall leaves when it ends
-        hooks["mocap_delay"] = lambda t: end - t if fault.t <= t < end else 0.0
-    else:
-        loss = 1.0 if fault.kind == "can_burst" else RANDOM_LOSS
-        rng = np.random.default_rng([seed, 1])
-        hooks["frame_loss"] = lambda t, way: fault.t <= t < end and bool(rng.random() < loss)
-    return hooks
+def with_faults(mission: Mission, *faults: SimFault) -> Mission:
+    """``mission`` with ``faults`` as its scenario's ``sim.faults`` (checked against its robot and run)."""
+    s = mission.scenario
+    return mission.with_scenario(s.model_copy(update={"sim": s.sim.model_copy(update={"faults": list(faults)})}))
 
 
 def mode2_span(mission: Mission) -> tuple[float, float]:
@@ -214,9 +193,9 @@ def _mode_at(log: runlog.RunLog, t: float) -> int | None:
 def run_one(mission: Mission, seed: int, window: tuple[float, float]) -> RunOutcome:
     fault = draw_fault(seed, mission, *window)
     with tempfile.TemporaryDirectory(prefix="mamba-hil-fault-") as runs:
-        result = asyncio.run(field_run(mission, Path(runs), **_injectors(fault, mission, seed)))
+        result = asyncio.run(field_run(with_faults(mission, fault), Path(runs)))
         log = runlog.load(result.run_dir)
-    mode = _mode_at(log, fault.t)
+    mode = _mode_at(log, fault.at_s)
     expected = expected_outcome(fault, mission)
     observed, delay = observe(log, fault)
     violations = []
@@ -224,7 +203,7 @@ def run_one(mission: Mission, seed: int, window: tuple[float, float]) -> RunOutc
         violations.append(f"expected {expected.outcome}, observed {observed}")
     elif expected.bound_s is not None and delay is not None and delay > expected.bound_s + TICK_SLACK_S:
         violations.append(f"{observed} after {delay:.3f} s, bound {expected.bound_s:.3f} s")
-    logged = {f["kind"] for f in log.channel("/faults") if f["t"] >= fault.t}
+    logged = {f["kind"] for f in log.channel("/faults") if f["t"] >= fault.at_s}
     if expected.logged and not expected.logged & logged:
         violations.append(f"no /faults entry of {sorted(expected.logged)} (logged: {sorted(logged)})")
     clearance = min(result.summary["min_clearance_m"]) if result.summary["min_clearance_m"] else math.inf
@@ -251,7 +230,7 @@ def campaign(mission: Mission, seeds, *, workers: int | None = None,
         "faults_injected": len(outcomes),
         "by_kind": {k: sum(o.fault.kind == k for o in outcomes) for k in KINDS},
         "by_kind_and_length": {f"{k} {length:g} s" if length is not None else k:
-                               sum(o.fault.kind == k and o.fault.length_s == length for o in outcomes)
+                               sum(o.fault.kind == k and o.fault.value == length for o in outcomes)
                                for k in KINDS for length in fault_lengths(k, mission)},
         "window_s": [round(window[0], 2), round(window[1], 2)],
         "outcomes_as_expected": sum(o.as_expected for o in outcomes),
