@@ -17,15 +17,7 @@ from scenario_support import short_scenario
 SCRIPT_AT_S = 8.0
 
 
-def test_a_capture_started_mid_run_by_a_lab_script_does_not_stop_the_robot(tmp_path, monkeypatch) -> None:
-    servers: list[lockstep.QtmServer] = []
-
-    class Recorded(lockstep.QtmServer):  # the run's own emulator, to know its port
-        def __init__(self, *args, **kwargs) -> None:
-            super().__init__(*args, **kwargs)
-            servers.append(self)
-
-    monkeypatch.setattr(lockstep, "QtmServer", Recorded)
+def test_a_capture_started_mid_run_by_a_lab_script_does_not_stop_the_robot(tmp_path) -> None:
     replies: list[bytes] = []
 
     async def lab_script(port: int) -> None:
@@ -38,9 +30,9 @@ def test_a_capture_started_mid_run_by_a_lab_script_does_not_stop_the_robot(tmp_p
 
     tasks: list[asyncio.Task] = []
 
-    def on_tick(t: float, core, modules) -> None:
+    def on_tick(t: float, core, robot) -> None:  # robot: the run's SimulatedRobot, its own QTM emulator
         if not tasks and t >= SCRIPT_AT_S:
-            tasks.append(asyncio.ensure_future(lab_script(servers[0].port)))
+            tasks.append(asyncio.ensure_future(lab_script(robot.server.port)))
 
     mission = load_mission(short_scenario(tmp_path, 20.0))
     result = asyncio.run(lockstep.field_run(mission, tmp_path / "runs", on_tick=on_tick))
