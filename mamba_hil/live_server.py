@@ -4,9 +4,10 @@
 A Foxglove WebSocket server (foxglove-sdk) with the run's channels, fed on its standard input with the
 batches of :mod:`mamba_hil.log_pipe`, the records the log writer gets: each goes out as it is (the
 project's channels, JSON with their JSON Schemas) and with its Foxglove view (:mod:`mamba_hil.foxglove_view`).
-Runs come and go (``Op.START``); the server stays, and so do its viewers. Its first line on standard
-output is the port it listens on, or ``error: ...``; it serves until its standard input ends (the command
-closed it, or died).
+Runs come and go (``Op.START``); the server stays, and so do its viewers. Viewers connect to its front
+(:mod:`mamba_hil.live_front`: the limits, both subprotocols, the latched channels), which relays to
+foxglove-sdk's server on a loopback port of its own. Its first line on standard output is the port it
+listens on, or ``error: ...``; it serves until its standard input ends (the command closed it, or died).
 
 It ignores SIGINT, SIGTERM and SIGHUP: a Ctrl-C or a service stop reaches the command, which stops in
 order and closes the pipe.
@@ -28,17 +29,19 @@ import orjson
 from foxglove import channels as fox_channels
 
 from mamba_hil import log_channels, log_pipe, service_log
+from mamba_hil.foxglove_view import LOG as LOG_TOPIC
 from mamba_hil.foxglove_view import SCHEMAS, FoxgloveView
+from mamba_hil.live_front import Front
 from mamba_hil.log_pipe import Op
 from mamba_hil.timebase import epoch_ns
 
 LOG = logging.getLogger("mamba_hil.live_view")
+LOOPBACK = "127.0.0.1"  # foxglove-sdk's server: reached through the front only
 
-LATCHED = (log_channels.MISSION, log_channels.STATE)  # repeated for late viewers: rare, and needed to draw
-# A latched topic's last message goes out again this often: a viewer that subscribes late (the server
-# activates a subscription some time after announcing it, longer on a loaded machine) has it within
-# this time; the repeats are the same message, harmless to a viewer.
-LATCH_REPEAT_S = 0.5
+# A viewer that subscribes to these gets their last message at once: rare messages, needed to draw the
+# run or to know what happened before it came (a viewer subscribes once a channel is announced, which
+# is when its first message is published: that message would reach no viewer)
+LATCHED = frozenset({log_channels.MISSION, log_channels.STATE, log_channels.FAULTS, log_channels.QTM_CAPTURE, LOG_TOPIC})
 # Once its input ends the server waits this long before it closes: the viewers get the last messages (the
 # run's end), which its sockets may still hold.
 CLOSE_GRACE_S = 0.5
@@ -50,10 +53,15 @@ class LiveServer:
 
     def __init__(self, host: str, port: int, name: str) -> None:
         self._context = foxglove.Context()
-        self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context)
-        self.port = self._server.port
+        self._server = foxglove.start_server(name=name, host=LOOPBACK, port=0, context=self._context)
         self._channels: dict[str, Any] = {}
-        self._latched: dict[str, tuple[bytes, int]] = {}
+        self._latched: dict[int, tuple[bytes, int]] = {}  # channel id -> its last (payload, log time)
+        try:
+            self._front = Front(host, port, self._server.port, self._latched.get)
+        except OSError:
+            self._server.stop()
+            raise
+        self.port = self._front.port
         self._view: FoxgloveView | None = None
         self.errors = 0
 
@@ -70,12 +78,9 @@ class LiveServer:
                     if self.errors == 1:
                         LOG.exception("live view: publishing %s failed (further failures are counted)", op[1])
 
-    def repeat_latched(self) -> None:
-        for topic, (data, stamp) in self._latched.items():
-            self._channel(topic).log(data, log_time=stamp)
-
     def stop(self) -> None:
-        self._server.stop()
+        self._server.stop()  # its connections end: the front's viewers go once they have what it sent
+        self._front.stop()
 
     def _channel(self, topic: str):
         channel = self._channels.get(topic)
@@ -93,16 +98,29 @@ class LiveServer:
         if view is None:  # records before any run's start: no time base to stamp them with
             return
         stamp = epoch_ns(view.start_epoch_ns, t)
-        self._channel(channel).log(data, log_time=stamp)
+        fox_channel = self._channel(channel)
+        fox_channel.log(data, log_time=stamp)
         if channel in LATCHED:
-            self._latched[channel] = (data, stamp)
+            self._latched[fox_channel.id()] = (data, stamp)  # read by the front's thread: one assignment
         if derive:
             for topic, derived in view.derive(channel, orjson.loads(data), t):
-                self._channel(topic).log(derived, log_time=stamp)
+                fox_channel = self._channel(topic)
+                fox_channel.log(derived, log_time=stamp)
+                if topic in LATCHED:
+                    self._latched[fox_channel.id()] = (derived.encode(), stamp)
+
+
+def normal_priority(pid: int) -> None:
+    """Every thread of process ``pid`` at normal priority (a policy is a thread's own on Linux)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+        except OSError:  # the thread has ended
+            pass
 
 
 def serve(server: LiveServer, source: BinaryIO) -> None:
-    """Publish the batches read from ``source`` until it ends; repeat the latched topics meanwhile."""
+    """Publish the batches read from ``source`` until it ends."""
     batches: queue.SimpleQueue[list[tuple] | None] = queue.SimpleQueue()
 
     def read_all() -> None:
@@ -111,23 +129,13 @@ def serve(server: LiveServer, source: BinaryIO) -> None:
                 batches.put(ops)
         finally:  # the end of the input, or a batch that does not decode: the server ends either way
             # The command is ending: what is left goes out at normal priority, or a busy machine could starve
-            # the publishing (main) thread past the command's wait. (The pid names that thread on Linux.)
-            os.sched_setscheduler(os.getpid(), os.SCHED_OTHER, os.sched_param(0))
+            # the publishing, the front's and foxglove-sdk's threads past the command's wait.
+            normal_priority(os.getpid())
             batches.put(None)
 
     threading.Thread(target=read_all, name="live-view-reader", daemon=True).start()
-    repeat_at = time.monotonic() + LATCH_REPEAT_S
-    while True:
-        try:
-            ops = batches.get(timeout=max(0.0, repeat_at - time.monotonic()))
-        except queue.Empty:
-            ops = []
-        if ops is None:
-            return
+    while (ops := batches.get()) is not None:
         server.apply(ops)
-        if time.monotonic() >= repeat_at:
-            server.repeat_latched()
-            repeat_at = time.monotonic() + LATCH_REPEAT_S
 
 
 def main(argv: list[str]) -> int:
@@ -142,6 +150,9 @@ def main(argv: list[str]) -> int:
         server = LiveServer(host, int(port), name)
     except RuntimeError as exc:  # foxglove's "Failed to bind port: ..."
         print(f"error: {str(exc).removeprefix('FoxgloveError: ')}", flush=True)
+        return 2
+    except OSError as exc:  # the front's port
+        print(f"error: {exc.strerror or exc}", flush=True)
         return 2
     print(server.port, flush=True)
     try:

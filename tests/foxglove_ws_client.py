@@ -52,9 +52,10 @@ def _decoder(channel: dict[str, Any]):
     return lambda payload: decode_strictly(cls, payload)
 
 
-async def collect(uri: str, stream: Stream, until) -> None:
-    """Receive into ``stream`` until the server closes or ``until(stream)`` is true."""
-    async with websockets.connect(uri, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
+async def collect(uri: str, stream: Stream, until, subprotocols: list[str] = SUBPROTOCOLS) -> None:
+    """Receive into ``stream`` until the server closes or ``until(stream)`` is true, having offered
+    ``subprotocols`` (Foxglove's, or Lichtblick's ``foxglove.websocket.v1`` alone)."""
+    async with websockets.connect(uri, subprotocols=subprotocols, max_size=None) as ws:
         stream.subprotocol = ws.subprotocol
         subscriptions: dict[int, tuple[str, Any]] = {}
         next_id = 0

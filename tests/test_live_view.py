@@ -17,7 +17,7 @@ from foxglove_ws_client import Stream, collect, connect_when_up
 from run_support import DAEMON_PROCESSES, cli, free_port
 from scenario_support import short_scenario
 
-from mamba_hil import live_view, log_pipe
+from mamba_hil import live_server, live_view, log_pipe
 from mamba_hil import log_channels as ch
 from mamba_hil.log_pipe import Op
 from mamba_hil.recording import encode_json
@@ -49,23 +49,27 @@ def every_topic_has_data(stream: Stream) -> bool:
     return RUN_TOPICS <= stream.topics() and all(stream.messages[t] for t in stream.topics())
 
 
-def watch(proc, port: int, stop_when_complete: bool) -> tuple[Stream, str]:
-    """Connect as soon as the server is up and take everything until the server goes away; then the
-    process's end: (the stream, its stderr)."""
-    stream = Stream()
+FOXGLOVE, LICHTBLICK = ["foxglove.sdk.v1"], ["foxglove.websocket.v1"]  # the subprotocol each asks for
+
+
+def watch(proc, port: int, stop_when_complete: bool, subprotocols=(FOXGLOVE,)) -> tuple[list[Stream], str]:
+    """Connect a viewer per entry of ``subprotocols`` as soon as the server is up and take everything until
+    the server goes away; then the process's end: (the streams, its stderr)."""
+    streams = [Stream() for _ in subprotocols]
     uri = f"ws://127.0.0.1:{port}"
 
     stopped = []
 
-    def until(s: Stream) -> bool:
-        if stop_when_complete and not stopped and every_topic_has_data(s):
+    def until(_: Stream) -> bool:
+        if stop_when_complete and not stopped and all(every_topic_has_data(s) for s in streams):
             proc.send_signal(signal.SIGTERM)  # one orderly stop: the end of the run is streamed too
             stopped.append(True)
         return False
 
     async def main() -> None:
         await connect_when_up(uri)
-        await asyncio.wait_for(collect(uri, stream, until), timeout=240)
+        await asyncio.wait_for(asyncio.gather(*(collect(uri, stream, until, offered)
+                                                for stream, offered in zip(streams, subprotocols))), timeout=240)
 
     try:
         asyncio.run(main())
@@ -74,11 +78,11 @@ def watch(proc, port: int, stop_when_complete: bool) -> tuple[Stream, str]:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    return stream, err
+    return streams, err
 
 
-def check_stream(stream: Stream, topics: set[str], started_ns: int) -> None:
-    assert stream.server_info["op"] == "serverInfo" and stream.subprotocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
+def check_stream(stream: Stream, topics: set[str], started_ns: int, subprotocol: str = FOXGLOVE[0]) -> None:
+    assert stream.server_info["op"] == "serverInfo" and stream.subprotocol == subprotocol
     assert topics <= stream.topics()
     for channel in stream.channels.values():  # every advertised channel: received and decoded
         assert stream.messages[channel["topic"]], channel["topic"]
@@ -93,16 +97,20 @@ def check_stream(stream: Stream, topics: set[str], started_ns: int) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_run_with_sim_streams_every_channel_to_a_protocol_level_client(tmp_path):
+def test_run_with_sim_streams_every_channel_to_foxglove_and_lichtblick_clients(tmp_path):
+    """Two protocol-level viewers at once: one asks for Foxglove's subprotocol, one for Lichtblick's
+    (``foxglove.websocket.v1``, the one older Foxglove spoke too)."""
     port = free_port()
     runs = tmp_path / "runs"
     started = time.time_ns()
     proc = cli("run", "--with-sim", "--config", str(CONFIG_DIR / "scenarios" / "fig7.yaml"), "--runs-dir", str(runs),
                "--qtm-port", str(free_port()), "--foxglove", str(port))
-    stream, err = watch(proc, port, stop_when_complete=True)
+    (foxglove, lichtblick), err = watch(proc, port, stop_when_complete=True, subprotocols=(FOXGLOVE, LICHTBLICK))
     # stopped in order by the signal; on a loaded machine the real-time run may stop on a fault first
     assert proc.returncode in (ExitCode.OK, ExitCode.FAULT), err[-3000:]
-    check_stream(stream, RUN_TOPICS, started)
+    check_stream(foxglove, RUN_TOPICS, started, FOXGLOVE[0])
+    check_stream(lichtblick, RUN_TOPICS, started, LICHTBLICK[0])
+    assert "handshake failed" not in err
     assert f"ws://127.0.0.1:{port}" in err  # the endpoint is logged at start
     summary = json.loads(next(runs.glob("*/summary.json")).read_text())
     wall = (time.time_ns() - started) / 1e9
@@ -116,7 +124,7 @@ def test_demo_realtime_streams_the_true_cm_too(tmp_path):
     started = time.time_ns()
     proc = cli("demo", "--realtime", "--quiet", "--scenario", str(short_scenario(tmp_path, 10.0)),
                "--out", str(tmp_path / "runs"), "--foxglove", str(port))
-    stream, err = watch(proc, port, stop_when_complete=False)
+    (stream,), err = watch(proc, port, stop_when_complete=False)
     assert proc.returncode == ExitCode.INCOMPLETE, err[-3000:]  # a 10 s run does not reach the path end
     check_stream(stream, RUN_TOPICS | {ch.TRUTH}, started)
     children = {m.child_frame_id for _, m in stream.messages[TF]}
@@ -230,7 +238,7 @@ def test_a_stalled_server_never_holds_up_the_run():
             os.kill(view._process.pid, signal.SIGCONT)
         # What is under test is the hand-over, not the priority: on a machine the rest of the suite keeps busy
         # a SCHED_IDLE server would get no CPU to catch up on the 2 MB it was sent.
-        os.sched_setscheduler(view._process.pid, os.SCHED_OTHER, os.sched_param(0))
+        live_server.normal_priority(view._process.pid)
         ticking = threading.Event()
 
         def tick() -> None:  # the run goes on: a batch a tick
