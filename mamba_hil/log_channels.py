@@ -9,6 +9,7 @@ recorder can check a message cheaply (:func:`compile_checks`) and Foxglove Studi
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -221,6 +222,111 @@ def check_message(checks: tuple[FieldCheck, ...], message: Any) -> str | None:
         if enum is not None and value not in enum:
             return f"{key!r} = {value!r} is not one of {sorted(enum, key=str)}"
     return None
+
+
+_INT_MAX = 2**63  # what a reader's int64 takes (a JSON integer may have thousands of digits)
+_JSON_TYPES: dict[str, Callable[[Any], bool]] = {
+    "number": lambda v: (type(v) is float and math.isfinite(v)) or (type(v) is int and abs(v) <= _INT_MAX),
+    "integer": lambda v: type(v) is int and abs(v) <= _INT_MAX,
+    "boolean": lambda v: type(v) is bool,
+    "string": lambda v: type(v) is str,
+    "null": lambda v: v is None,
+    "array": lambda v: type(v) is list,
+    "object": lambda v: type(v) is dict,
+}
+
+# A compiled schema: the value -> None if it fits, else (the path to what does not, why)
+Validator = Callable[[Any], "tuple[list[str], str] | None"]
+
+
+def compile_validator(schema: dict[str, Any]) -> Validator:
+    """The full check of a decoded JSON value against ``schema`` (the keywords the channels use: type,
+    enum, properties, required, items, minItems, maxItems; numbers finite). For what a reader takes
+    from a file; the recorder checks its own messages cheaply (:func:`check_message`)."""
+    names = schema.get("type")
+    names = [] if names is None else names if isinstance(names, list) else [names]
+    type_checks = [_JSON_TYPES[name] for name in names]
+    enum = [(e, type(e)) for e in schema["enum"]] if "enum" in schema else None
+    required = list(schema.get("required", ()))
+    properties = [(key, compile_validator(spec)) for key, spec in schema.get("properties", {}).items()]
+    items = compile_validator(schema["items"]) if "items" in schema else None
+    min_items, max_items = schema.get("minItems", 0), schema.get("maxItems", math.inf)
+    leaf_types = _leaf_types(schema["items"]) if "items" in schema else None
+
+    def check(value: Any) -> tuple[list[str], str] | None:
+        if type_checks and not any(fits(value) for fits in type_checks):
+            return [], f"is {_describe(value)}, not {' or '.join(names)}"
+        if enum is not None and not any(value == e and type(value) is t for e, t in enum):
+            return [], f"= {_describe(value)} is not one of {[e for e, _ in enum]}"
+        if type(value) is dict:
+            for key in required:
+                if key not in value:
+                    return [key], "is missing"
+            for key, check_property in properties:
+                if key in value and (why := check_property(value[key])) is not None:
+                    why[0].append(key)
+                    return why
+        elif type(value) is list:
+            if not min_items <= len(value) <= max_items:
+                return [], f"has {len(value)} items"
+            if items is not None and not (leaf_types is not None and _all_fit(value, leaf_types)):
+                for k, item in enumerate(value):
+                    if (why := items(item)) is not None:
+                        why[0].append(f"[{k}]")
+                        return why
+        return None
+
+    return check
+
+
+_PY_TYPES_OF_JSON = {"number": {float, int}, "integer": {int}, "boolean": {bool}, "string": {str},
+                     "null": {type(None)}}
+
+
+def _leaf_types(schema: dict[str, Any]) -> frozenset[type] | None:
+    """The Python types a schema of a plain JSON type takes (None: a schema with more to it)."""
+    if set(schema) - {"type", "description"} or "type" not in schema:
+        return None
+    names = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+    return frozenset().union(*(_PY_TYPES_OF_JSON.get(name, ()) for name in names)) if all(
+        name in _PY_TYPES_OF_JSON for name in names) else None
+
+
+def _all_fit(values: list, types: frozenset[type]) -> bool:
+    """Whether every item is of ``types`` and every number finite and in range, checked at C speed (a
+    False only sends the caller to check the items one by one)."""
+    kinds = set(map(type, values))
+    if not kinds <= types:
+        return False
+    if float in kinds or int in kinds:
+        if type(None) in kinds:
+            return False
+        try:
+            if not math.isfinite(math.fsum(values)):
+                return False
+        except OverflowError:
+            return False
+        if int in kinds and not -_INT_MAX <= min(values) <= max(values) <= _INT_MAX:
+            return False
+    return True
+
+
+def schema_error(validator: Validator, message: Any) -> str | None:
+    """Why ``message`` does not fit (its compiled schema ``validator``), or None."""
+    why = validator(message)
+    if why is None:
+        return None
+    path, text = why
+    where = "".join(p if p.startswith("[") else f".{p}" for p in reversed(path)).lstrip(".")
+    return f"{where or 'the message'} {text}"
+
+
+def _describe(value: Any) -> str:
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
+
+
+VALIDATORS: dict[str, Validator] = {name: compile_validator(schema) for name, schema in SCHEMAS.items()}
 
 
 def finite_or_none(value: float) -> float | None:

@@ -1,4 +1,7 @@
-"""``mamba-hil plot RUN_DIR``: redraw a run's three figures from its ``run.mcap`` alone."""
+"""``mamba-hil plot RUN_DIR``: redraw a run's three figures from its ``run.mcap`` alone.
+
+A file it will not read (not there, not a regular file, not MCAP, beyond the reader's bounds, a record
+that does not fit its channel's schema) is one line and exit status 2."""
 
 from __future__ import annotations
 
@@ -6,11 +9,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from mcap.exceptions import McapError
+from mcap.exceptions import InvalidMagic, McapError
 
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
 from mamba_hil.commands.startup import check_writable_dir
+from mamba_vocabulary import ExitCode
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,14 +36,22 @@ def run(args: argparse.Namespace) -> int:
     try:
         log = runlog.load(path, ch.FIGURE_CHANNELS)
     except FileNotFoundError:
-        print(f"mamba-hil plot: no run log at {path}", file=sys.stderr)
-        return 1
+        return _refuse(f"no run log at {path}")
+    except InvalidMagic:
+        return _refuse(f"{path} is not an MCAP file")
+    except runlog.UnreadableLog as exc:
+        return _refuse(f"not read: {exc}")
     except (OSError, McapError) as exc:
-        print(f"mamba-hil plot: cannot read {path}: {exc}", file=sys.stderr)
-        return 1
+        return _refuse(f"cannot read {path}: {exc}")
     out = args.out if args.out is not None else path.parent
     for figure in plots.save_figures(log, out):
         print(figure)
     if not log.complete:
-        print(f"note: {path} was not closed properly (killed run?): plotted what it holds", file=sys.stderr)
-    return 0
+        print(f"note: {path} was not closed properly (killed run?) or is damaged: plotted what it holds up to there",
+              file=sys.stderr)
+    return ExitCode.OK
+
+
+def _refuse(why: str) -> int:
+    print(f"mamba-hil plot: {why}", file=sys.stderr)
+    return ExitCode.USAGE
