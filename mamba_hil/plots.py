@@ -22,18 +22,39 @@ from mamba_hil import log_channels as ch
 from mamba_hil.runlog import RunLog
 
 FIGURE_NAMES = ("trajectory.png", "heading.png", "phi0.png")
+# A value beyond this (m, s, rad) is no lab's, and matplotlib cannot place ticks near 1e308: not drawn
+PLOTTABLE_MAX = 1e9
+_LEGEND_OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "borderaxespad": 0.0}  # off the data
 _DPI = 120
 _SWITCH_STYLE = {"color": "0.35", "linestyle": "--", "linewidth": 0.9}
 _MODE2_SHADE = {"color": "tab:orange", "alpha": 0.08, "linewidth": 0}
 
 
+def _column(log: RunLog, channel: str, key: str) -> np.ndarray:
+    """``log.column``, with numbers beyond PLOTTABLE_MAX as gaps (NaN)."""
+    values = log.column(channel, key)
+    if values.dtype.kind == "f":
+        with np.errstate(invalid="ignore"):
+            values = np.where(np.abs(values) <= PLOTTABLE_MAX, values, np.nan)
+    return values
+
+
+def _plottable(*values: float) -> bool:
+    return all(isinstance(v, (int, float)) and abs(v) <= PLOTTABLE_MAX for v in values)
+
+
+def _obstacles(mission: dict) -> list[dict]:
+    """The mission's obstacles that can be drawn."""
+    return [o for o in mission.get("obstacles", []) if _plottable(*o["center"], o["r_s"], o["r_m"])]
+
+
 def switch_times(log: RunLog) -> np.ndarray:
     """Times of the guidance mode switches: flagged ``switched`` or a change of ``mode``."""
-    t = log.column(ch.GUIDANCE, "t")
+    t = _column(log, ch.GUIDANCE, "t")
     if t.size == 0:
         return t
-    flagged = log.column(ch.GUIDANCE, "switched").astype(bool)
-    mode = log.column(ch.GUIDANCE, "mode")
+    flagged = _column(log, ch.GUIDANCE, "switched").astype(bool)
+    mode = _column(log, ch.GUIDANCE, "mode")
     changed = np.zeros(t.size, dtype=bool)
     changed[1:] = mode[1:] != mode[:-1]
     return np.unique(t[flagged | changed])
@@ -41,8 +62,8 @@ def switch_times(log: RunLog) -> np.ndarray:
 
 def mode2_spans(log: RunLog) -> list[tuple[float, float]]:
     """(start, end) time intervals during which the guidance was in Mode 2 (obstacle avoidance)."""
-    t = log.column(ch.GUIDANCE, "t")
-    in_mode2 = log.column(ch.GUIDANCE, "mode") == 2
+    t = _column(log, ch.GUIDANCE, "t")
+    in_mode2 = _column(log, ch.GUIDANCE, "mode") == 2
     spans, start = [], None
     for time, active in zip(t, in_mode2):
         if active and start is None:
@@ -58,8 +79,8 @@ def mode2_spans(log: RunLog) -> list[tuple[float, float]]:
 def cm_track(log: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """(t, x, y, label) of the best CM trajectory in the log: the plant's truth, else the estimate."""
     if log.count(ch.TRUTH):
-        return log.column(ch.TRUTH, "t"), log.column(ch.TRUTH, "cm_x"), log.column(ch.TRUTH, "cm_y"), "true CM"
-    return log.column(ch.CM, "t"), log.column(ch.CM, "x"), log.column(ch.CM, "y"), "estimated CM"
+        return _column(log, ch.TRUTH, "t"), _column(log, ch.TRUTH, "cm_x"), _column(log, ch.TRUTH, "cm_y"), "true CM"
+    return _column(log, ch.CM, "t"), _column(log, ch.CM, "x"), _column(log, ch.CM, "y"), "estimated CM"
 
 
 def min_clearance(x: np.ndarray, y: np.ndarray, obstacles: list[dict]) -> float:
@@ -78,8 +99,9 @@ def trajectory_figure(log: RunLog) -> Figure:
     fig = Figure(figsize=(9, 4.8), layout="constrained")
     ax = fig.add_subplot()
     mission = log.mission or {}
-    obstacles = mission.get("obstacles", [])
+    obstacles = _obstacles(mission)
     waypoints = np.asarray(mission.get("waypoints", []), dtype=float).reshape(-1, 2)
+    waypoints = waypoints[np.all(np.abs(waypoints) <= PLOTTABLE_MAX, axis=1)]
     if len(waypoints):
         ax.plot(waypoints[:, 0], waypoints[:, 1], color="k", linewidth=1.2, label="path", zorder=2)
     for k, obstacle in enumerate(obstacles):
@@ -91,7 +113,7 @@ def trajectory_figure(log: RunLog) -> Figure:
         ax.plot(*center, marker="+", color="0.3", zorder=2)
 
     if log.count(ch.TRUTH) and log.count(ch.CM):
-        ax.plot(log.column(ch.CM, "x"), log.column(ch.CM, "y"), color="tab:cyan", linewidth=0.7,
+        ax.plot(_column(log, ch.CM, "x"), _column(log, ch.CM, "y"), color="tab:cyan", linewidth=0.7,
                 label="estimated CM", zorder=3)
     t, x, y, label = cm_track(log)
     if t.size:
@@ -103,10 +125,10 @@ def trajectory_figure(log: RunLog) -> Figure:
             ax.plot(np.interp(switches, t, x), np.interp(switches, t, y), "D", color="tab:orange",
                     markersize=5, label="mode switch", zorder=5, linestyle="none")
         clearance = min_clearance(x, y, obstacles)
-        if math.isfinite(clearance):
-            verdict = "r_s violated" if clearance < 0 else "r_s respected"
-            ax.text(0.01, 0.02, f"min clearance to r_s: {clearance:.2f} m ({verdict})", transform=ax.transAxes,
-                    fontsize=9, bbox={"facecolor": "white", "edgecolor": "0.7", "alpha": 0.9})
+        if math.isfinite(clearance):  # above the axes, off the data
+            verdict = "r_s VIOLATED" if clearance < 0 else "r_s respected"
+            ax.set_title(f"min clearance to r_s: {clearance:.2f} m ({verdict})", loc="right", fontsize=9,
+                         color="tab:red" if clearance < 0 else "black")
     else:
         _no_data(ax, "no CM data in the log")
 
@@ -114,72 +136,87 @@ def trajectory_figure(log: RunLog) -> Figure:
     ax.autoscale_view()
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"(a) trajectory, {mission.get('scenario', 'run')}")
+    ax.set_title(f"(a) trajectory, {mission.get('scenario', 'run')}", loc="left")
     ax.grid(True, linewidth=0.4, alpha=0.6)
-    _legend(ax, loc="best", fontsize=8, ncols=2)
+    _legend(ax, fontsize=8, **_LEGEND_OUTSIDE)
     return fig
 
 
 def heading_figure(log: RunLog) -> Figure:
-    """(b): theta_ref raw, smoothed and filtered, the measured heading (degrees), and the current's correction."""
-    fig = Figure(figsize=(9, 4), layout="constrained")
-    ax = fig.add_subplot()
-    t = log.column(ch.GUIDANCE, "t")
-    control_t = log.column(ch.CONTROL, "t")
-    measured = log.column(ch.CONTROL, "heading")
+    """(b): theta_ref raw, smoothed and filtered and the measured heading, in degrees; with the current's
+    correction (docs/guidance.md) in the log, the crab angle there too, and below, one quantity per axis,
+    the observer's current estimate [m/s] and the integral LOS offset [m]."""
+    t = _column(log, ch.GUIDANCE, "t")
+    current = _current(log, t)
+    fig = Figure(figsize=(9, 4 if current is None else 7), layout="constrained")
+    if current is None:
+        axes = [fig.add_subplot()]
+    else:
+        axes = list(fig.subplots(3, 1, sharex=True, height_ratios=[3, 1.2, 1.2]))
+    ax = axes[0]
+    control_t = _column(log, ch.CONTROL, "t")
     if not t.size and not control_t.size:
         _no_data(ax, "no guidance or control data in the log")
     series = [
-        (t, log.column(ch.GUIDANCE, "theta_ref_raw"), r"$\theta_{ref}$ raw", {"color": "0.6", "linewidth": 0.8}),
-        (t, log.column(ch.GUIDANCE, "theta_ref_smoothed"), r"$\theta_{ref}$ smoothed", {"color": "tab:blue"}),
-        (t, log.column(ch.GUIDANCE, "theta_ref_filtered"), r"$\theta_{ref}$ filtered",
+        (t, _column(log, ch.GUIDANCE, "theta_ref_raw"), r"$\theta_{ref}$ raw", {"color": "0.6", "linewidth": 0.8}),
+        (t, _column(log, ch.GUIDANCE, "theta_ref_smoothed"), r"$\theta_{ref}$ smoothed", {"color": "tab:blue"}),
+        (t, _column(log, ch.GUIDANCE, "theta_ref_filtered"), r"$\theta_{ref}$ filtered",
          {"color": "tab:green", "linestyle": "-."}),
-        (control_t, measured, r"heading $\theta_N$", {"color": "tab:red", "linewidth": 0.8, "alpha": 0.8}),
+        (control_t, _column(log, ch.CONTROL, "heading"), r"heading $\theta_N$",
+         {"color": "tab:red", "linewidth": 0.8, "alpha": 0.8}),
     ]
-    anchor = _first_finite(log.column(ch.GUIDANCE, "theta_ref_smoothed"))
+    anchor = _first_finite(_column(log, ch.GUIDANCE, "theta_ref_smoothed"))
     for times, angles, label, style in series:
-        if times.size and np.isfinite(angles).any():
+        if times.size and angles.shape == times.shape and np.isfinite(angles).any():
             ax.plot(times, np.degrees(_unwrap_near(angles, anchor)), label=label, **style)
-    _draw_current(ax, log, t)
-    _mark_switches(ax, log)
-    ax.set_xlabel("t [s]")
     ax.set_ylabel("angle [deg]")
     ax.set_title("(b) heading reference and heading")
-    ax.grid(True, linewidth=0.4, alpha=0.6)
-    _legend(ax, loc="best", fontsize=8)
+    if current is not None:
+        crab, estimate, offset = current
+        ax.plot(t, np.degrees(crab), color="tab:purple", linewidth=0.9, linestyle=":",
+                label="current correction (crab)")
+        if estimate is not None:
+            axes[1].plot(t, estimate[:, 0], color="tab:brown", linewidth=0.8, label=r"$\hat c_x$")
+            axes[1].plot(t, estimate[:, 1], color="tab:olive", linewidth=0.8, label=r"$\hat c_y$")
+        else:
+            _no_data(axes[1], "no current estimate in the log")
+        axes[1].set_ylabel("current estimate\n[m/s]")
+        if offset is not None:
+            axes[2].plot(t, offset, color="tab:gray", linewidth=0.8, linestyle="--", label=r"$\sigma y_{int}$")
+        else:
+            _no_data(axes[2], "no integral offset in the log")
+        axes[2].set_ylabel("integral LOS offset\n[m]")
+    for k, panel in enumerate(axes):
+        _mark_switches(panel, log, labelled=k == 0)
+        panel.grid(True, linewidth=0.4, alpha=0.6)
+        _legend(panel, fontsize=8, **_LEGEND_OUTSIDE)
+    axes[-1].set_xlabel("t [s]")
     return fig
 
 
-def _draw_current(ax: Axes, log: RunLog, t: np.ndarray) -> None:
-    """The current's correction (docs/guidance.md), when the log has it: the crab angle on the heading axis
-    and, on a second axis, the observer's estimate and the integral LOS offset."""
-    crab = log.column(ch.GUIDANCE, "crab")
+def _current(log: RunLog, t: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+    """The current's correction when the log has it: (crab [rad], estimate (n, 2) [m/s] or None,
+    integral offset [m] or None)."""
+    crab = _column(log, ch.GUIDANCE, "crab")
     if not t.size or crab.shape != t.shape or not np.isfinite(crab).any():
-        return
-    ax.plot(t, np.degrees(crab), color="tab:purple", linewidth=0.9, linestyle=":", label="current correction (crab)")
-    estimate = log.column(ch.GUIDANCE, "current_estimate")
-    offset = log.column(ch.GUIDANCE, "ilos_offset")
-    twin = ax.twinx()
-    if estimate.ndim == 2 and estimate.shape == (t.size, 2):
-        twin.plot(t, estimate[:, 0], color="tab:brown", linewidth=0.8, label=r"current estimate $\hat c_x$ [m/s]")
-        twin.plot(t, estimate[:, 1], color="tab:olive", linewidth=0.8, label=r"current estimate $\hat c_y$ [m/s]")
-    if offset.shape == t.shape:
-        twin.plot(t, offset, color="tab:gray", linewidth=0.8, linestyle="--", label=r"$\sigma y_{int}$ [m]")
-    twin.set_ylabel("current estimate [m/s], integral offset [m]")
-    _legend(twin, loc="lower right", fontsize=7)
+        return None
+    estimate = _column(log, ch.GUIDANCE, "current_estimate")
+    offset = _column(log, ch.GUIDANCE, "ilos_offset")
+    return (crab, estimate if estimate.shape == (t.size, 2) else None,
+            offset if offset.shape == t.shape and offset.dtype.kind == "f" else None)
 
 
 def phi0_figure(log: RunLog) -> Figure:
     """(c): the heading controller's joint offset phi0 in degrees, with its saturation limits."""
     fig = Figure(figsize=(9, 3.4), layout="constrained")
     ax = fig.add_subplot()
-    t = log.column(ch.CONTROL, "t")
+    t = _column(log, ch.CONTROL, "t")
     if t.size:
-        ax.plot(t, np.degrees(log.column(ch.CONTROL, "phi0")), color="tab:blue", linewidth=1.0, label=r"$\phi_0$")
+        ax.plot(t, np.degrees(_column(log, ch.CONTROL, "phi0")), color="tab:blue", linewidth=1.0, label=r"$\phi_0$")
     else:
         _no_data(ax, "no control data in the log")
     limit = (log.mission or {}).get("phi0_max_rad")
-    if isinstance(limit, (int, float)) and math.isfinite(limit):
+    if _plottable(limit):
         for sign in (1, -1):
             ax.axhline(sign * math.degrees(limit), color="tab:red", linestyle=":", linewidth=1.0,
                        label=r"$\pm\phi_{0,max}$" if sign > 0 else None)
@@ -188,7 +225,7 @@ def phi0_figure(log: RunLog) -> Figure:
     ax.set_ylabel(r"$\phi_0$ [deg]")
     ax.set_title(r"(c) heading control input $\phi_0$")
     ax.grid(True, linewidth=0.4, alpha=0.6)
-    _legend(ax, loc="upper right", fontsize=8)
+    _legend(ax, fontsize=8, **_LEGEND_OUTSIDE)
     return fig
 
 
@@ -233,11 +270,13 @@ def _draw_all(log: RunLog, share: list[tuple[Callable[[RunLog], Figure], Path]])
         draw(log).savefig(path, dpi=_DPI)
 
 
-def _mark_switches(ax: Axes, log: RunLog) -> None:
+def _mark_switches(ax: Axes, log: RunLog, labelled: bool = True) -> None:
     for k, (start, end) in enumerate(mode2_spans(log)):
-        ax.axvspan(start, end, label="Mode 2" if k == 0 else None, **_MODE2_SHADE)
+        if math.isfinite(start) and math.isfinite(end):
+            ax.axvspan(start, end, label="Mode 2" if k == 0 and labelled else None, **_MODE2_SHADE)
     for k, time in enumerate(switch_times(log)):
-        ax.axvline(time, label="mode switch" if k == 0 else None, **_SWITCH_STYLE)
+        if math.isfinite(time):
+            ax.axvline(time, label="mode switch" if k == 0 and labelled else None, **_SWITCH_STYLE)
 
 
 def _legend(ax: Axes, **kwargs: object) -> None:

@@ -126,12 +126,12 @@ def test_plot_command_redraws_the_pngs_in_the_run_folder(run_dir, capsys):
 
 
 def test_plot_command_on_a_missing_or_broken_log_says_so_without_a_traceback(tmp_path, capsys):
-    assert main(["plot", str(tmp_path)]) == 1
+    assert main(["plot", str(tmp_path)]) == 2
     assert "no run log" in capsys.readouterr().err
     (tmp_path / "run.mcap").write_bytes(b"garbage")
-    assert main(["plot", str(tmp_path)]) == 1
+    assert main(["plot", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "cannot read" in err and "Traceback" not in err
+    assert "not an MCAP file" in err and "Traceback" not in err
 
 
 def test_a_log_killed_early_or_without_mission_still_gives_three_figures(run_dir, tmp_path, capsys):
@@ -149,3 +149,43 @@ def test_a_log_killed_early_or_without_mission_still_gives_three_figures(run_dir
         rec.write(ch.STATE, {"t": 0.0, "state": "configure", "previous": None, "reason": None}, 0.0)
     paths = plots.save_figures(runlog.load(empty), empty)
     assert all(os.path.getsize(p) > 0 for p in paths)
+
+
+def _units(label: str) -> set[str]:
+    import re
+
+    return set(re.findall(r"\[([^\]]+)\]", label))
+
+
+def test_each_axis_shows_one_quantity_with_its_legend_off_the_data(tmp_path):
+    """heading.png with the current's correction: angles in degrees on one axis, the current estimate
+    [m/s] and the integral offset [m] each on its own; no legend over any axes' data."""
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path) as rec:
+        rec.write(ch.MISSION, MISSION, 0.0)
+        for k in range(200):
+            t = 0.05 * k
+            rec.write(ch.GUIDANCE, {"t": t, "mode": 1, "obstacle": None, "segment": 0, "cross_track": 0.0,
+                                    "theta_ref_raw": 0.1, "theta_ref_smoothed": 0.1, "theta_ref_filtered": 0.1,
+                                    "theta_ref_rate": 0.0, "switched": False, "current_estimate": [0.05, -0.02],
+                                    "ilos_offset": 0.01 * t, "crab": 0.02}, t)
+            rec.write(ch.CONTROL, {"t": t, "phi0": 0.0, "heading": 0.1, "heading_rate": 0.0, "heading_error": 0.0}, t)
+            rec.write(ch.CM, {"t": t, "x": 0.1 * t, "y": 0.0, "heading": 0.1}, t)
+    log = runlog.load(path)
+    for draw in (plots.trajectory_figure, plots.heading_figure, plots.phi0_figure):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+        fig = draw(log)
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        renderer = canvas.get_renderer()
+        for ax in fig.axes:
+            assert len(_units(ax.get_ylabel())) == 1, ax.get_ylabel()
+            legend = ax.get_legend()
+            if legend is not None:
+                for other in fig.axes:
+                    assert not legend.get_window_extent(renderer).overlaps(other.get_window_extent(renderer))
+        if draw is plots.heading_figure:
+            assert [_units(ax.get_ylabel()) for ax in fig.axes] == [{"deg"}, {"m/s"}, {"m"}]
+        if draw is plots.phi0_figure:
+            assert _units(fig.axes[0].get_ylabel()) == {"deg"}
