@@ -27,10 +27,12 @@ order and closes the log; the writer ends with it.
 from __future__ import annotations
 
 import fcntl
+import importlib.metadata
 import logging
 import math
 import os
 import pickle
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -39,8 +41,8 @@ from typing import Any, BinaryIO, Protocol
 
 import orjson
 
+from mamba_hil import __version__, log_pipe, rt_process, run_folder
 from mamba_hil import log_channels as ch
-from mamba_hil import log_pipe, rt_process
 from mamba_hil.log_pipe import Op
 from mamba_hil.foxglove_view import SCHEMAS as FOXGLOVE_SCHEMAS
 from mamba_hil.foxglove_view import FoxgloveView
@@ -95,6 +97,7 @@ class LogFile:
     def __init__(self, path: Path | str, start_epoch_ns: int, kept: Collection[str] = ()) -> None:
         self.path = Path(path)
         self.recorder = RunRecorder(path, start_epoch_ns=start_epoch_ns)  # flushed when the run's process says
+        describe_run(self.recorder, self.path.parent)
         self.view = FoxgloveView(start_epoch_ns)
         self.view_errors = 0
         self._pending: list[tuple[str, bytes, float, bool]] = []
@@ -150,6 +153,43 @@ class LogFile:
         self.derive_pending()
         self.recorder.close()
         return {"counts": dict(self.recorder.counts), "view_errors": self.view_errors}
+
+
+RUN_METADATA = "mamba-hil"  # the Metadata record of what wrote the file
+CONFIG_MEDIA_TYPE = "application/yaml"
+
+
+def describe_run(recorder: RunRecorder, run_dir: Path) -> None:
+    """What the file alone tells about the run: the software that wrote it (a Metadata record) and the
+    run's resolved configuration, the folder's ``config.yaml`` (an Attachment), when it is there."""
+    recorder.add_metadata(RUN_METADATA, software_metadata())
+    config = run_dir / run_folder.CONFIG_NAME
+    try:
+        data, mtime_ns = config.read_bytes(), config.stat().st_mtime_ns
+    except OSError:  # a log outside a run folder (tests, tools)
+        return
+    recorder.add_attachment(run_folder.CONFIG_NAME, CONFIG_MEDIA_TYPE, data, mtime_ns)
+
+
+def software_metadata() -> dict[str, str]:
+    """mamba-hil's version, its git commit when it runs from a checkout (``-dirty``: with changes), and
+    the versions of Python and of the libraries that shape the files."""
+    entries = {"version": __version__, "python": platform.python_version()}
+    for package in ("foxglove-sdk", "mcap", "numpy"):
+        try:
+            entries[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    source = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        entries["commit"] = commit + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):  # installed from a wheel, or no git
+        pass
+    return entries
 
 
 class _Writing:

@@ -176,6 +176,19 @@ class RunRecorder(CheckedChannels):
             if not self._closed:
                 self._add(topic, data, t)
 
+    def add_metadata(self, name: str, entries: dict[str, str]) -> None:
+        """A Metadata record (name, key-value strings): what the file alone tells about the run."""
+        with self._lock:
+            if not self._closed:
+                self._writer.add_metadata(name, entries)
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, create_time_ns: int = 0) -> None:
+        """An Attachment record (a file carried in the log, e.g. the run's configuration)."""
+        with self._lock:
+            if not self._closed:
+                self._writer.add_attachment(create_time=create_time_ns, log_time=self.start_epoch_ns, name=name,
+                                            media_type=media_type, data=data)
+
     def flush_if_due(self, wall_now: float) -> None:
         """Put everything recorded so far on disk as complete chunks, if the last flush is old enough."""
         with self._lock:
