@@ -220,22 +220,21 @@ class Front:
     async def _send_latched(self, viewer: ServerConnection, sub_id: int, channel_id: int,
                             subscribed: dict[int, int]) -> None:
         latest = self._latched(channel_id)
-        if latest is None:
-            return
-        await viewer.send(_message_data(sub_id, *latest))
+        if latest is not None:
+            await viewer.send(_message_data(sub_id, *latest))
 
-        async def again_if_changed(sent_stamp: int) -> None:
+        async def again_if_changed(sent: tuple[bytes, int] | None) -> None:
             # foxglove-sdk sends what is logged once it has taken the subscription, which the front forwards
             # right after this: a message logged in between would reach this viewer from neither.
             await asyncio.sleep(LATCH_CHECK_S)
             now = self._latched(channel_id)
-            if now is not None and now[1] != sent_stamp and subscribed.get(sub_id) == channel_id:
+            if now is not None and now is not sent and subscribed.get(sub_id) == channel_id:
                 try:
                     await viewer.send(_message_data(sub_id, *now))
                 except ConnectionClosed:
                     pass
 
-        task = asyncio.create_task(again_if_changed(latest[1]))
+        task = asyncio.create_task(again_if_changed(latest))
         self._background.add(task)
         task.add_done_callback(self._background.discard)
 

@@ -17,7 +17,7 @@ from foxglove_ws_client import Stream, collect
 from run_support import DAEMON_PROCESSES
 from websockets.asyncio.server import serve
 
-from mamba_hil import live_front, live_view, log_pipe
+from mamba_hil import live_front, live_server, live_view, log_pipe
 from mamba_hil import log_channels as ch
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.live_front import CONNECTIONS_MAX, HANDSHAKE_S, MESSAGE_MAX_BYTES, VIEWERS_MAX, Front
@@ -43,6 +43,7 @@ def peak_rss_mb(pid: int) -> float:
 @pytest.fixture
 def view():
     view = live_view.LiveView(port=0)
+    live_server.normal_priority(view._process.pid)  # what is under test is the stream, not the priority
     view.start_run(START_NS)
     view.send(log_pipe.frame([(Op.RECORD, ch.MISSION, MISSION, 0.0, True), (Op.RECORD, ch.STATE, STATE, 0.5, False)]))
     yield view
@@ -54,14 +55,18 @@ def uri(view: live_view.LiveView) -> str:
 
 
 def watch_for(view: live_view.LiveView, seconds: float, subprotocols: list[str]) -> Stream:
-    """What a viewer receives in its first ``seconds``."""
+    """What a viewer receives until it has the latched /mission and /state (within 30 s), and ``seconds`` more."""
     stream = Stream()
 
     async def main() -> None:
-        try:
-            await asyncio.wait_for(collect(uri(view), stream, lambda s: False, subprotocols), seconds)
-        except TimeoutError:
-            pass
+        loop = asyncio.get_running_loop()
+        task = asyncio.create_task(collect(uri(view), stream, lambda s: False, subprotocols))
+        deadline = loop.time() + 30
+        while not (stream.messages[ch.MISSION] and stream.messages[ch.STATE]) and loop.time() < deadline:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(seconds)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
 
     asyncio.run(main())
     return stream
@@ -71,8 +76,8 @@ def watch_for(view: live_view.LiveView, seconds: float, subprotocols: list[str])
 def test_a_late_viewer_gets_each_latched_message_once_with_its_own_time(view, subprotocol):
     """Both subprotocols are served; /mission and /state, logged before the viewer came, arrive once each
     (not again every 0.5 s), stamped when they were logged."""
-    first = watch_for(view, 2.5, [subprotocol])
-    second = watch_for(view, 2.5, [subprotocol])  # another subscriber later: it gets them too
+    first = watch_for(view, 2.0, [subprotocol])
+    second = watch_for(view, 2.0, [subprotocol])  # another subscriber later: it gets them too
     for stream in (first, second):
         assert stream.subprotocol == subprotocol
         assert stream.messages[ch.MISSION] == [(START_NS, json.loads(MISSION))]
@@ -87,11 +92,11 @@ def test_a_viewer_sees_a_latched_message_logged_after_it_subscribed_once_too(vie
             if len(s.messages[ch.STATE]) == 1 and not sent:
                 view.send(log_pipe.frame([(Op.RECORD, ch.STATE, STATE.replace(b"0.5", b"0.75"), 0.75, False)]))
                 sent.append(time.monotonic())
-            return False
+            return len(s.messages[ch.STATE]) >= 2
 
         sent: list[float] = []
         try:
-            await asyncio.wait_for(collect(uri(view), stream, until), 3.0)
+            await asyncio.wait_for(collect(uri(view), stream, until), 30)
         except TimeoutError:
             pass
 
@@ -109,13 +114,14 @@ async def _send_unfinished(address: str, fragments: int) -> int | None:
                 yield chunk
             await asyncio.sleep(30)  # never finished
 
-        try:
+        try:  # (a send of fragments may go on to its end after the close: the close code tells)
             await asyncio.wait_for(ws.send(unfinished()), 10)
-        except websockets.ConnectionClosed:
+        except (websockets.ConnectionClosed, TimeoutError):
             pass
+        try:
+            await asyncio.wait_for(ws.wait_closed(), 10)
         except TimeoutError:
             return None
-        await ws.wait_closed()
         return ws.close_code
 
 
@@ -189,7 +195,7 @@ def test_idle_connections_are_capped_and_timed_out_and_viewers_beyond_the_cap_ge
     _, code, reason = asyncio.run(viewers())
     assert code == 1013 and "try again later" in reason
     # the viewers gone, a new one is served again
-    assert watch_for(view, 1.5, ["foxglove.sdk.v1"]).messages[ch.MISSION]
+    assert watch_for(view, 0.0, ["foxglove.sdk.v1"]).messages[ch.MISSION]
 
 
 def test_a_viewer_that_takes_nothing_is_let_go_with_1008(monkeypatch, caplog):
