@@ -38,16 +38,22 @@ LOG = logging.getLogger(__name__)
 NOTIFIER_TIMEOUT_S = 0.02
 
 
+def innermost(bus: can.BusABC) -> can.BusABC:
+    """The bus under wrappers such as ``sim_plant.lossy_bus.LossyBus`` (which keep it in ``.bus``)."""
+    while isinstance(getattr(bus, "bus", None), can.BusABC):
+        bus = bus.bus
+    return bus
+
+
 def open_tap(bus: can.BusABC) -> can.BusABC:
     """A second end on ``bus``'s channel, stamping frames on the same clock as ``bus`` receives them.
 
-    A wrapping bus with the wrapped one in ``.bus`` (``sim_plant.lossy_bus.LossyBus``) is tapped on the
-    wire it wraps. ValueError for an interface this function cannot open a second end of.
+    A wrapping bus (:func:`innermost`) is tapped on the wire it wraps. ValueError for an interface this
+    function cannot open a second end of.
     """
-    while isinstance(getattr(bus, "bus", None), can.BusABC):
-        bus = bus.bus
-    if isinstance(bus, InProcessBus):  # read in batches: senders do not wake the capture's thread
-        return InProcessBus(bus.channel_id, clock=bus.clock, wake_on_send=False)
+    bus = innermost(bus)
+    if isinstance(bus, InProcessBus):  # read in batches: senders do not wake the capture's thread; on bus's host
+        return InProcessBus(bus.channel_id, clock=bus.clock, wake_on_send=False, local_to=bus)
     if isinstance(bus, VirtualBus):
         return can.Bus(interface="virtual", channel=bus.channel_id)
     if isinstance(bus, SocketcanBus):
@@ -66,18 +72,29 @@ def clock_offset(log_clock: Callable[[], float], tap: can.BusABC) -> float:
     return log_clock() - bus_time(tap)
 
 
-class _OnRunClock(can.Listener):
-    """Hands each frame to ``writer`` with its timestamp moved by ``offset_s`` (a copy: frames may be shared)."""
+def sent_by_daemon(msg: can.Message, own_ids: frozenset[int]) -> bool:
+    """Whether a frame the tap heard is one the daemon sent: from this host (SocketCAN's ``MSG_DONTROUTE``,
+    python-can's ``is_rx=False``; the in-process tap likewise) with an ID the daemon sends. On vcan the
+    emulated modules are on this host too: their IDs tell them apart."""
+    return not msg.is_rx and not msg.is_error_frame and msg.arbitration_id in own_ids
 
-    def __init__(self, writer: can.Listener, offset_s: float) -> None:
+
+class _OnRunClock(can.Listener):
+    """Hands each frame to ``writer`` (a copy: frames may be shared) with its timestamp moved by ``offset_s``,
+    on the channel a user knows, marked sent (Tx) when the daemon sent it and received (Rx) otherwise."""
+
+    def __init__(self, writer: can.Listener, offset_s: float, channel: str, own_ids: frozenset[int]) -> None:
         self.writer = writer
         self.offset_s = offset_s
+        self.channel = channel
+        self.own_ids = own_ids
         self.frames = 0
 
     def on_message_received(self, msg: can.Message) -> None:
-        if self.offset_s:
-            msg = copy.copy(msg)
-            msg.timestamp += self.offset_s
+        tx = sent_by_daemon(msg, self.own_ids)
+        msg = copy.copy(msg)
+        msg.timestamp += self.offset_s
+        msg.channel, msg.is_rx = self.channel, not tx
         self.writer.on_message_received(msg)
         self.frames += 1
 
@@ -88,18 +105,21 @@ class _OnRunClock(can.Listener):
 class CanCapture:
     """Capture every frame on ``tap`` into ``path`` until :meth:`stop`; frame time + ``offset_s`` = log time."""
 
-    def __init__(self, tap: can.BusABC, path: Path | str, offset_s: float = 0.0) -> None:
+    def __init__(self, tap: can.BusABC, path: Path | str, offset_s: float = 0.0, channel: str = "can0",
+                 own_ids: frozenset[int] = frozenset()) -> None:
         self.path = Path(path)
         self.tap = tap
         self._writer = can.Logger(self.path)
-        self._listener = _OnRunClock(self._writer, offset_s)
+        self._listener = _OnRunClock(self._writer, offset_s, channel, own_ids)
         self._notifier = can.Notifier(tap, [self._listener], timeout=NOTIFIER_TIMEOUT_S)
 
     @classmethod
-    def start(cls, bus: can.BusABC, path: Path | str, log_clock: Callable[[], float]) -> CanCapture:
-        """Capture the channel of ``bus``; ``log_clock()`` is now on the clock of the run's other logs."""
+    def start(cls, bus: can.BusABC, path: Path | str, log_clock: Callable[[], float], channel: str,
+              own_ids: frozenset[int]) -> CanCapture:
+        """Capture the channel of ``bus``, named ``channel`` in the file; ``log_clock()`` is now on the clock
+        of the run's other logs; frames from this host with ``own_ids`` are the daemon's (sent)."""
         tap = open_tap(bus)
-        return cls(tap, path, clock_offset(log_clock, tap))
+        return cls(tap, path, clock_offset(log_clock, tap), channel, own_ids)
 
     def stop(self) -> int:
         """Write what is still waiting, close the file and the tap; the number of frames written."""
@@ -113,33 +133,36 @@ class CanCapture:
         return self._listener.frames
 
 
-CapturedFrame = tuple[float, int, bool, bytes]  # (timestamp on the log's clock, arbitration ID, extended ID, data)
+# (timestamp on the log's clock, arbitration ID, extended ID, data, received (False: the daemon sent it), error frame)
+CapturedFrame = tuple[float, int, bool, bytes, bool, bool]
 
 
 class HandedOverCapture:
     """A capture of an ``inprocess`` bus whose file another process writes: :meth:`take` hands over the
     frames heard since the last call, on the clock of the run's other logs (a :class:`FrameLog` writes them)."""
 
-    def __init__(self, tap: InProcessBus, offset_s: float = 0.0) -> None:
+    def __init__(self, tap: InProcessBus, offset_s: float = 0.0, own_ids: frozenset[int] = frozenset()) -> None:
         self.tap = tap
         self.offset_s = offset_s
-        self.channel = str(tap.channel_id)
+        self.own_ids = own_ids
         self.frames = 0
 
     @classmethod
-    def start(cls, bus: can.BusABC, log_clock: Callable[[], float]) -> HandedOverCapture:
-        """Tap the channel of ``bus`` (ValueError unless it is an ``inprocess`` bus)."""
+    def start(cls, bus: can.BusABC, log_clock: Callable[[], float], own_ids: frozenset[int]) -> HandedOverCapture:
+        """Tap the channel of ``bus`` (ValueError unless it is an ``inprocess`` bus); its frames with
+        ``own_ids`` are the daemon's (sent)."""
         tap = open_tap(bus)
         if not isinstance(tap, InProcessBus):
             tap.shutdown()
             raise ValueError(f"only an in-process bus can hand its frames over, not a {type(bus).__name__}")
-        return cls(tap, clock_offset(log_clock, tap))
+        return cls(tap, clock_offset(log_clock, tap), own_ids)
 
     def take(self) -> list[CapturedFrame]:
         """Every frame heard since the last call, oldest first."""
-        queue, offset = self.tap.take_all(), self.offset_s
+        queue, offset, own = self.tap.take_all(), self.offset_s, self.own_ids
         self.frames += len(queue)
-        return [(m.timestamp + offset, m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in queue]
+        return [(m.timestamp + offset, m.arbitration_id, m.is_extended_id, bytes(m.data), not sent_by_daemon(m, own),
+                 m.is_error_frame) for m in queue]
 
     def stop(self) -> list[CapturedFrame]:
         """The frames still to hand over; the tap is closed."""
@@ -158,9 +181,10 @@ class FrameLog:
         self.frames = 0
 
     def write(self, frames: list[CapturedFrame]) -> None:
-        for timestamp, arbitration_id, extended, data in frames:
+        for timestamp, arbitration_id, extended, data, received, error in frames:
             self._writer.on_message_received(can.Message(timestamp=timestamp, arbitration_id=arbitration_id,
-                                                         is_extended_id=extended, data=data, channel=self.channel))
+                                                         is_extended_id=extended, data=data, channel=self.channel,
+                                                         is_rx=received, is_error_frame=error))
         self.frames += len(frames)
 
     def close(self) -> int:

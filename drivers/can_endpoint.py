@@ -47,6 +47,7 @@ class EndpointStats:
     rx_errors: int = 0  # errors reading from the interface
     unknown_id: int = 0  # IDs the DBC does not define, extended IDs, nodes this end does not serve
     malformed: int = 0  # known IDs with a bad length, frame type or value
+    error_frames: int = 0  # error frames the interface reported (SocketCAN CAN_RAW_ERR_FILTER: every class)
 
 
 @contextmanager
@@ -67,7 +68,9 @@ def _below_error(record: logging.LogRecord) -> bool:
 
 def open_bus(channel: CanChannel) -> can.BusABC:
     """A python-can bus for the channel; CanInterfaceMissing if it does not exist, else CanBusError (one line)."""
-    kwargs = {"bitrate": channel.bitrate} if channel.interface != "socketcan" else {}
+    # socketcan: the interface's bit rate is set with ip link, and every class of error frame is received
+    # (python-can sets CAN_RAW_ERR_FILTER to all of them unless told to ignore them: said here, not assumed)
+    kwargs = {"bitrate": channel.bitrate} if channel.interface != "socketcan" else {"ignore_rx_error_frames": False}
     try:
         with _errors_raised_not_logged():
             return can.Bus(interface=channel.interface, channel=channel.channel, **kwargs)
@@ -117,6 +120,10 @@ class CanEndpoint:
                 return count
             count += 1
             stats.rx += 1
+            if msg.is_error_frame:
+                stats.error_frames += 1
+                self.on_error_frame(msg)
+                continue
             try:
                 frame = decode(msg)
             except MalformedFrame:
@@ -130,6 +137,9 @@ class CanEndpoint:
     def on_frame(self, frame: Frame) -> None:
         """A valid frame of the protocol, just received."""
         raise NotImplementedError
+
+    def on_error_frame(self, msg: can.Message) -> None:
+        """An error frame the interface reported (counted already); nothing more by default."""
 
     def close(self) -> None:
         """Shut the bus down if the endpoint opened it."""

@@ -7,6 +7,7 @@ from configured modules are counted and dropped; nothing raises out of :meth:`Jo
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import time
@@ -19,13 +20,24 @@ from typing import NamedTuple
 import can
 import numpy as np
 
-from drivers.can_capture import CanCapture, CapturedFrame, HandedOverCapture
+from drivers.can_capture import CanCapture, CapturedFrame, HandedOverCapture, innermost
 from drivers.can_endpoint import CanBusError, CanEndpoint, EndpointStats
+from drivers.can_wire import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, error_classes, frame_bits_worst_case
+from drivers.inprocess_bus import InProcessBus
 from drivers.joint_protocol import Frame, JointProtocol, Status, shared_protocol
 from drivers.joint_spec import CanChannel, JointBusSpec, JointModule
+from mamba_vocabulary import FaultKind
 
 LOG = logging.getLogger(__name__)
 RECEIVED_KEPT = 2048  # statuses kept for take_received(): ~2 s of 18 modules at 50 Hz
+# How long one tick's references may take to get into the interface's transmit queue as it drains: a quarter
+# of the 50 Hz period. At 1 Mbit/s the 18 of Mamba take 1.7 ms on the wire (worst-case stuffing), so a queue
+# of 10 empties in time; what is still refused then is a missed reference.
+PACING_BUDGET_S = 0.005
+BUS_NODE = 0  # the key of faults of the whole bus in faulty_modules() (module node IDs are 1..31)
+_MISSED = frozenset({FaultKind.REFERENCES_MISSED})
+_BUS_OFF = frozenset({FaultKind.BUS_OFF})
+ERROR_LOG_INTERVAL_S = 1.0  # error frames other than bus-off and restart: at most one log line per this
 
 
 class ModuleStatus(NamedTuple):
@@ -56,6 +68,8 @@ class BusStats(EndpointStats):
     foreign: int = 0  # valid frames not meant for the topside (another sender's references or group frames)
     rejected_references: int = 0  # reference values replaced (NaN/inf/unusable input) before sending
     clamped_references: int = 0  # reference values clamped to the joint limit
+    refused_references: int = 0  # reference frames the interface refused (queue full within the pacing, bus off)
+    bus_off: int = 0  # times the interface reported bus-off (CAN_ERR_BUSOFF)
 
 
 @dataclass
@@ -64,6 +78,8 @@ class _Track:
     counter: int = 0  # counter of the last reference sent
     status: ModuleStatus | None = None
     missed: int = 0
+    reached: float | None = None  # driver clock when the interface last took a reference for it
+    refused_since: float | None = None  # driver clock of the first refused reference since the last one taken
 
 
 def sanitize_references(phi: object, n: int, limit: float) -> tuple[list[float], int, int]:
@@ -103,6 +119,7 @@ class JointBus(CanEndpoint):
         bus: can.BusABC | None = None,
         clock: Callable[[], float] = time.monotonic,
         protocol: JointProtocol | None = None,
+        pacing_s: float = PACING_BUDGET_S,
     ) -> None:
         protocol = protocol or shared_protocol()
         unsupported = sorted(m.node_id for m in spec.modules if m.node_id not in protocol.node_ids)
@@ -119,7 +136,18 @@ class JointBus(CanEndpoint):
         self._reference_slots = [(node, track, track.module.joint - 1 if track.module.axis == "horizontal" else None)
                                  for node, track in self._tracks.items()]
         self._capture: CanCapture | HandedOverCapture | None = None
+        self.pacing_s = pacing_s
+        self.bus_is_off = False  # from the interface's error frames: bus-off until it says it restarted
+        self._errors_logged_at = -math.inf
         super().__init__(BusStats(), bus=bus, channel=channel, protocol=protocol)
+        inner = innermost(self.bus)
+        # The name a user knows the bus by (can0, vcan0, the lab's channel), for the run's can.log.
+        self.channel_name = str(channel.channel if channel is not None else
+                                getattr(inner, "channel_id", None) or getattr(inner, "channel", None) or inner.channel_info)
+        self._wire = inner if isinstance(inner, InProcessBus) else None
+        bitrate = self._wire.bitrate if self._wire is not None else channel.bitrate if channel is not None else 1_000_000
+        self._retry_s = frame_bits_worst_case(protocol.reference_message(spec.modules[0].node_id).length) / bitrate
+        self.own_ids = frozenset(protocol.reference_id(m.node_id) for m in spec.modules)
 
     # --- sending --------------------------------------------------------------------------
 
@@ -130,13 +158,59 @@ class JointBus(CanEndpoint):
         self.stats.rejected_references += replaced
         self.stats.clamped_references += clamped
         enable = bool(enable)
+        now = self.clock()
+        give_up = self._pacing_deadline()
         for node_id, track, joint_index in self._reference_slots:
             track.counter = (track.counter + 1) % 256
             angle = 0.0 if joint_index is None else angles[joint_index]
-            self.send(self.protocol.encode_reference(node_id, angle, enable, track.counter))
+            if self._send_paced(self.protocol.encode_reference(node_id, angle, enable, track.counter), give_up):
+                track.reached, track.refused_since = now, None
+            else:
+                self.stats.refused_references += 1
+                if track.refused_since is None:
+                    track.refused_since = now
         return angles
 
+    def _pacing_deadline(self) -> float:
+        """When this tick's references stop waiting for room: on the in-process wire's time, else the monotonic clock."""
+        return (self._wire.now() if self._wire is not None else time.monotonic()) + self.pacing_s
+
+    def _send_paced(self, msg: can.Message, give_up: float) -> bool:
+        """Send ``msg``, waiting for room in the transmit queue until ``give_up``; whether the interface took it.
+
+        The in-process bus waits itself (on its own time: simulated in lockstep). python-can's socketcan
+        refuses a full queue at once (ENOBUFS, whatever the timeout), so it is tried again one frame's time
+        later, as the queue drains; any other refusal (the interface is down) is final."""
+        wire = self._wire
+        while True:
+            try:
+                self.bus.send(msg, timeout=0.0 if wire is None else max(0.0, give_up - wire.now()))
+            except can.CanError as exc:
+                if (wire is not None or getattr(exc, "error_code", None) != errno.ENOBUFS
+                        or time.monotonic() + self._retry_s > give_up):
+                    self.stats.tx_errors += 1
+                    return False
+                time.sleep(self._retry_s)
+                continue
+            self.stats.tx += 1
+            return True
+
     # --- receiving ------------------------------------------------------------------------
+
+    def on_error_frame(self, msg: can.Message) -> None:
+        classes = error_classes(msg)
+        if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self.stats.bus_off += 1
+            self.bus_is_off = True
+            LOG.error("CAN bus off on %s: no frame reaches the modules until the interface restarts "
+                      "(ip link set %s type can restart-ms 100)", self.channel_name, self.channel_name)
+        elif msg.arbitration_id & CAN_ERR_RESTARTED:
+            self.bus_is_off = False
+            LOG.warning("CAN %s restarted after bus-off", self.channel_name)
+        elif time.monotonic() - self._errors_logged_at >= ERROR_LOG_INTERVAL_S:
+            self._errors_logged_at = time.monotonic()
+            LOG.warning("CAN error frame on %s: %s (data %s; %d error frames so far)", self.channel_name,
+                        ", ".join(classes) or "no class", bytes(msg.data).hex(), self.stats.error_frames)
 
     def on_frame(self, frame: Frame) -> None:
         if not isinstance(frame, Status):
@@ -199,9 +273,22 @@ class JointBus(CanEndpoint):
             if t.status is None or now - t.status.last_seen > timeout_s
         )
 
+    def starved_modules(self, timeout_s: float) -> list[int]:
+        """Configured node IDs whose references the interface has refused for longer than ``timeout_s``."""
+        now = self.clock()
+        return sorted(node for node, t in self._tracks.items()
+                      if t.refused_since is not None and now - t.refused_since > timeout_s)
+
     def faulty_modules(self) -> dict[int, frozenset[str]]:
-        """node_id -> faults, for the modules whose latest status reports any."""
-        return {node: s.faults for node, s in self.status().items() if s.faults}
+        """node_id -> faults, for the modules whose latest status reports any or whose references the
+        interface refused for the spec's ``reference_timeout_s`` (``references_missed``); ``BUS_NODE`` ->
+        ``bus_off`` while the interface is bus-off."""
+        faults = {node: s.faults for node, s in self.status().items() if s.faults}
+        for node in self.starved_modules(self.spec.reference_timeout_s):
+            faults[node] = faults.get(node, frozenset()) | _MISSED
+        if self.bus_is_off:
+            faults[BUS_NODE] = _BUS_OFF
+        return faults
 
     # --- the capture ----------------------------------------------------------------------
 
@@ -210,7 +297,7 @@ class JointBus(CanEndpoint):
         ``log_clock``'s time. False (and a warning) where the bus cannot be tapped."""
         self.stop_capture()
         try:
-            self._capture = CanCapture.start(self.bus, path, log_clock)
+            self._capture = CanCapture.start(self.bus, path, log_clock, self.channel_name, self.own_ids)
         except (ValueError, OSError, can.CanError) as exc:
             LOG.warning("no CAN capture in %s: %s", path, exc)
             return False
@@ -221,11 +308,11 @@ class JointBus(CanEndpoint):
         stamped on ``log_clock``'s time); the channel's name, or None (and no capture) for any other bus."""
         self.stop_capture()
         try:
-            capture = HandedOverCapture.start(self.bus, log_clock)
+            capture = HandedOverCapture.start(self.bus, log_clock, self.own_ids)
         except ValueError:
             return None
         self._capture = capture
-        return capture.channel
+        return self.channel_name
 
     def take_captured(self) -> list[CapturedFrame]:
         """The frames a handed-over capture heard since the last call (none for any other capture)."""

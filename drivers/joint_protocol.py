@@ -18,6 +18,7 @@ import can
 import cantools
 from cantools.database.can import Database, Message
 
+from drivers.can_wire import frame_bits_worst_case  # noqa: F401 - the protocol's bus-load budget uses it
 from drivers.dbc_codec import MessageCodec
 
 from mamba_vocabulary import FaultKind
@@ -106,18 +107,6 @@ class Status(NamedTuple):
 
 
 Frame = Reference | Status
-
-
-def frame_bits_worst_case(dlc: int, extended: bool = False) -> int:
-    """Bits on the wire of one classic CAN data frame with worst-case bit stuffing.
-
-    Davis et al. (2007): g + 8n + 13 + floor((g + 8n - 1) / 4), with g = 34 (11-bit ID) or 54
-    (29-bit ID) stuffable header bits; the 13 are CRC delimiter, ACK, EOF and the 3-bit intermission.
-    """
-    if not 0 <= dlc <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, not {dlc}")
-    g = 54 if extended else 34
-    return g + 8 * dlc + 13 + (g + 8 * dlc - 1) // 4
 
 
 class JointProtocol:

@@ -33,6 +33,8 @@ class JointBusSpec:
     modules: tuple[JointModule, ...]
     n_joints: int  # phi_1..phi_n_joints, each driven by one horizontal module
     limit_rad: float  # every reference sent is within +-limit_rad
+    # A module whose references the interface refuses this long has missed them (its own watchdog holds by then)
+    reference_timeout_s: float = 0.2
 
     def horizontal_modules(self) -> tuple[JointModule, ...]:
         return tuple(m for m in self.modules if m.axis == "horizontal")

@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import uuid
+from typing import TYPE_CHECKING
+
 from drivers.joint_spec import CanChannel, JointBusSpec, JointModule
 from mamba_hil.config.lab import CanBusSpec
 from mamba_hil.config.robot import RobotConfig
+
+if TYPE_CHECKING:
+    import can
+
+MAX_NODES = 31  # module node IDs 1..31 (drivers/mamba_joints.dbc)
 
 
 def joint_bus_spec(robot: RobotConfig) -> JointBusSpec:
@@ -12,8 +20,21 @@ def joint_bus_spec(robot: RobotConfig) -> JointBusSpec:
         modules=tuple(JointModule(m.node_id, m.axis, m.joint) for m in robot.modules),
         n_joints=robot.n_joints,
         limit_rad=robot.joints.limit_rad,
+        reference_timeout_s=robot.module_watchdog.reference_timeout_s,
     )
 
 
 def can_channel(spec: CanBusSpec) -> CanChannel:
     return CanChannel(spec.interface, spec.channel, spec.bitrate)
+
+
+def inprocess_pair(spec: CanBusSpec) -> tuple[can.BusABC, can.BusABC]:
+    """Two ends (the simulated robot's, the daemon's) of a new in-process channel at the lab's bit rate: the bus
+    of the lockstep run and of ``run --with-sim``. The daemon's end has the lab's transmit queue; the robot's
+    end stands for every module's own controller, each with its status frame to send: a queue of one frame
+    per possible node (they queue in node order, which is also the order arbitration gives them)."""
+    import can  # python-can: only for the commands that open a bus
+
+    channel = f"mamba-hil-{uuid.uuid4().hex[:8]}"
+    return (can.Bus(interface="inprocess", channel=channel, bitrate=spec.bitrate, txqueuelen=MAX_NODES),
+            can.Bus(interface="inprocess", channel=channel, bitrate=spec.bitrate, txqueuelen=spec.txqueuelen))

@@ -61,7 +61,7 @@ class ModuleHealth:
 
     joint_angles: np.ndarray  # measured phi_1..phi_{N-1}, NaN where never heard
     silent: tuple[int, ...] = ()  # configured node IDs not heard within the module timeout
-    faults: Mapping[int, frozenset[str]] = field(default_factory=dict)  # node ID -> active FaultKind values
+    faults: Mapping[int, frozenset[str]] = field(default_factory=dict)  # node ID (0: the bus) -> active FaultKind values
     fresh: np.ndarray | None = None  # per joint: measured just now (None: all are); stale ones are not judged stuck
 
 
@@ -78,6 +78,11 @@ class LoopStats:
     guidance_updates: int = 0
     commands_refused: int = 0
     ticks: int = 0
+
+
+def _fault_detail(node: int, kind: FaultKind) -> str:
+    """``module 3: leak``; node 0 is the bus itself (drivers.joint_bus.BUS_NODE): ``CAN bus: bus off``."""
+    return f"module {node}: {kind.text}" if node else f"CAN bus: {kind.text}"
 
 
 class ControlLoop:
@@ -272,11 +277,11 @@ class ControlLoop:
             current |= {(self._joint_nodes[j], FaultKind.JOINT_STUCK) for j in self._motion.stuck()}
         for node, kind in sorted(current - self._active_faults):
             response = getattr(responses, kind, responses.other)
-            self._fault(now, kind, response, node, f"module {node}: {kind.text}")
+            self._fault(now, kind, response, node or None, _fault_detail(node, kind))
             if worst is None or response == "abort":
-                worst = (response, f"module {node}: {kind.text}")
+                worst = (response, _fault_detail(node, kind))
         for node, kind in sorted(self._active_faults - current):
-            self._fault(now, kind.cleared, "info", node, f"module {node}: {kind.text} cleared")
+            self._fault(now, kind.cleared, "info", node or None, f"{_fault_detail(node, kind)} cleared")
         self._active_faults = current
         if worst is not None and not self.lifecycle.finished:
             response, detail = worst

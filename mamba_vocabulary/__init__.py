@@ -97,6 +97,9 @@ class FaultKind(StrEnum):
     NON_FINITE = "non_finite"  # the plant or the estimate became NaN/inf
     COMMAND_REFUSED = "command_refused"  # a command the state does not allow
     LOG_REJECTED = "log_rejected"  # a message the run log refused (mamba_hil.recording)
+    # found by the daemon's CAN driver (drivers.joint_bus): the references do not reach a module, or any
+    REFERENCES_MISSED = "references_missed", True  # the interface refused them for the module's watchdog timeout
+    BUS_OFF = "bus_off", True  # the CAN interface went bus-off (an error frame with CAN_ERR_BUSOFF); node 0: the bus
 
     @property
     def cleared(self) -> str:

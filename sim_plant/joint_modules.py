@@ -26,7 +26,9 @@ from typing import Protocol
 
 import can
 
+from drivers.can_capture import innermost
 from drivers.can_endpoint import CanBusError, CanEndpoint, EndpointStats
+from drivers.inprocess_bus import InProcessBus
 from drivers.joint_protocol import Frame, JointProtocol, Reference, Status
 from mamba_hil.can_wiring import can_channel
 from mamba_hil.config.lab import CanBusSpec
@@ -126,6 +128,8 @@ class EmulatedModules(CanEndpoint):
         self._now = 0.0  # the tick being run: when a reference arrived
         super().__init__(ModuleStats(), bus=bus, channel=None if can_spec is None else can_channel(can_spec),
                          protocol=protocol)
+        wire = innermost(self.bus)
+        self._wire = wire if isinstance(wire, InProcessBus) else None
         # sensor readings are limited to what the status frame can carry (the DBC's ranges)
         status = self.protocol.status_message(robot.modules[0].node_id)
         ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in status.signals}
@@ -152,6 +156,10 @@ class EmulatedModules(CanEndpoint):
         if self._t0 is None:
             self._t0 = now
         self._now = now
+        if self._wire is not None and self._wire.simulated:
+            # A tick stands for the firmware's work over the period that starts now: on a simulated clock the
+            # frames still on the wire (the daemon's references of this tick: 1.7 ms at 1 Mbit/s) arrive first.
+            self._wire.wait_idle(self._period / 2)
         self.poll()
         angles = list(self.plant.joint_angles())  # plain floats: indexed once per module
         for node in self._nodes.values():

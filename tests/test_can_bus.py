@@ -153,7 +153,8 @@ def test_unknown_and_malformed_frames_are_counted_and_ignored(rig):
     peer.send(can.Message(arbitration_id=0x281, is_extended_id=False, is_error_frame=True))
     peer.send(can.Message(arbitration_id=0x201, is_extended_id=False, data=b"\0\0\1\1"))  # someone else's reference
     assert bus.poll() == 7
-    assert (bus.stats.unknown_id, bus.stats.malformed, bus.stats.foreign, bus.stats.status) == (3, 3, 1, 0)
+    assert (bus.stats.unknown_id, bus.stats.malformed, bus.stats.foreign, bus.stats.status) == (3, 2, 1, 0)
+    assert bus.stats.error_frames == 1  # the interface's error report, counted as such (not a malformed frame)
     assert bus.status() == {}
 
 

@@ -19,7 +19,7 @@ from drivers.can_capture import FrameLog
 from drivers.joint_bus import JointBus
 from drivers.joint_protocol import DBC_PATH
 from mamba_hil import run_folder
-from mamba_hil.can_wiring import joint_bus_spec
+from mamba_hil.can_wiring import MAX_NODES, joint_bus_spec
 from mamba_hil.config import CONFIG_DIR, load_mission, load_robot
 from sim_plant.joint_modules import EmulatedModules
 
@@ -32,6 +32,9 @@ class StillPlant:  # test double: joints that stay where they are
     def set_mode(self, joint, mode): ...
     def joint_angles(self):
         return np.zeros(ROBOT.n_joints)
+
+
+FRAME_4_S, FRAME_7_S = 95e-6, 125e-6  # a reference and a status frame at 1 Mbit/s, worst-case stuffing
 
 
 def _lines(path: Path) -> list[str]:
@@ -48,7 +51,7 @@ def capture_traffic(tmp_path, handed_over: bool, log_offset: float) -> tuple[Pat
     now = {"t": 0.0}
     channel = f"capture-{uuid.uuid4().hex}"
     daemon_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"])
-    modules_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"])
+    modules_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"], txqueuelen=MAX_NODES)
     bus = JointBus(joint_bus_spec(ROBOT), bus=daemon_end, clock=lambda: now["t"])
     modules = EmulatedModules(ROBOT, StillPlant(), bus=modules_end)
     log = tmp_path / ("handed-over.log" if handed_over else "can.log")
@@ -62,6 +65,9 @@ def capture_traffic(tmp_path, handed_over: bool, log_offset: float) -> tuple[Pat
             modules.tick(now["t"])
             if frame_log is not None:
                 frame_log.write(bus.take_captured())
+        modules_end.wait_idle(1.0)  # the last tick's status frames finish on the wire
+        if frame_log is not None:
+            frame_log.write(bus.take_captured())
         written = bus.stop_capture() if frame_log is None else frame_log.close()
     finally:
         bus.close()
@@ -78,7 +84,9 @@ def test_every_frame_of_both_ends_is_in_the_log_with_its_send_time_on_the_log_cl
     assert written == len(lines) == sent == 50 * 2 * len(ROBOT.modules)
     stamps = [_stamp(line) for line in lines]
     assert stamps == sorted(stamps)
-    assert stamps[0] == pytest.approx(log_offset, abs=1e-6) and stamps[-1] == pytest.approx(log_offset + 0.98, abs=1e-6)
+    # each frame stamped when its last bit is on the wire: the tick's time + the frames before it and its own
+    assert stamps[0] == pytest.approx(log_offset + FRAME_4_S, abs=1e-6)
+    assert log_offset + 0.98 < stamps[-1] < log_offset + 0.98 + 2 * len(ROBOT.modules) * FRAME_7_S
     ids = [int(line.split()[2].split("#")[0], 16) for line in lines]
     first_tick = ids[: 2 * len(ROBOT.modules)]
     assert first_tick == [DB.get_message_by_name(f"JointRef_{m.node_id:02d}").frame_id for m in ROBOT.modules] + [
@@ -160,13 +168,19 @@ def test_the_run_folder_holds_every_frame_on_the_mcap_clock(demo_run):
 
     summary = json.loads((demo_run / "summary.json").read_text())
     lines = _lines(demo_run / run_folder.CAN_LOG_NAME)
-    assert len(lines) == summary["can_log_frames"] == summary["bus"]["tx"] + summary["modules"]["tx"] > 0
-    # The references of each tick leave at the tick's time, which the MCAP's /joint_refs records.
+    sent = summary["bus"]["tx"] + summary["modules"]["tx"]
+    # every frame that was on the wire when the run ended: the last tick's status may still have been queued
+    assert len(lines) == summary["can_log_frames"] and 0 <= sent - len(lines) <= len(ROBOT.modules)
+    # The references of each tick reach the wire one after the other from the tick's time, which the MCAP's
+    # /joint_refs records: the k-th of a tick is stamped k frame times after it (its last bit on the wire).
     ref_ids = {DB.get_message_by_name(f"JointRef_{n:02d}").frame_id for n in range(1, 32)}
-    ref_times = sorted({_stamp(line) for line in lines if int(line.split()[2].split("#")[0], 16) in ref_ids})
+    ref_times = [_stamp(line) for line in lines if int(line.split()[2].split("#")[0], 16) in ref_ids]
     with (demo_run / "run.mcap").open("rb") as f:
         mcap_times = [message.log_time * 1e-9 for _, _, message in make_reader(f).iter_messages(topics=["/joint_refs"])]
-    assert ref_times == pytest.approx(mcap_times, abs=1e-6)
+    n = len(ROBOT.modules)
+    assert len(ref_times) == n * len(mcap_times)
+    expected = [t + (k + 1) * FRAME_4_S for t in mcap_times for k in range(n)]
+    assert ref_times == pytest.approx(expected, abs=3e-6)  # the log's microseconds, of a Unix time
 
 
 def test_cantools_decodes_every_line_of_the_capture(demo_run):

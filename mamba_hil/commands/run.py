@@ -62,14 +62,10 @@ async def run_with_sim(mission: Mission, runs_dir: Path | None, persist: bool,
     The daemon starts only once the emulated QTM server listens: if it cannot bind its port, this
     fails at once, rather than letting the daemon read whichever process owns that port.
     """
-    import uuid
-
-    import can
-
+    from mamba_hil.can_wiring import inprocess_pair
     from sim_plant.realtime import run_sim
 
-    channel = f"mamba-hil-{uuid.uuid4().hex[:8]}"
-    sim_bus, daemon_bus = can.Bus(interface="inprocess", channel=channel), can.Bus(interface="inprocess", channel=channel)
+    sim_bus, daemon_bus = inprocess_pair(mission.lab.can)
     stop, ready = asyncio.Event(), asyncio.Event()
     sim = asyncio.create_task(run_sim(mission, bus=sim_bus, stop=stop, ready=ready))
     listening = asyncio.create_task(ready.wait())

@@ -14,6 +14,9 @@ class CanBusSpec(StrictModel):
     interface: Literal["socketcan", "virtual"] = "socketcan"
     channel: Name = "vcan0"
     bitrate: int = Field(default=1_000_000, ge=10_000, le=1_000_000)  # classic CAN: 10 kbit/s .. 1 Mbit/s
+    # Transmit queue (frames) of the in-process bus that stands in for the interface (lockstep, run --with-sim);
+    # 10 is Linux's default for a CAN interface. A real one's is set with ip link; run checks it at start.
+    txqueuelen: int = Field(default=10, ge=1, le=100_000)
 
 
 class QtmTransform(StrictModel):

@@ -11,12 +11,9 @@ from __future__ import annotations
 
 import asyncio
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-
-import can
 
 from mamba_hil import log_channels as ch
 from mamba_hil.config import Mission
@@ -143,14 +140,12 @@ async def field_run(
     """
     from drivers.joint_bus import JointBus
     from drivers.qtm_mocap import QtmDriverSpec, QtmMocap
-    from mamba_hil.can_wiring import joint_bus_spec
+    from mamba_hil.can_wiring import can_channel, inprocess_pair, joint_bus_spec
 
     s = mission.scenario
     qtm_spec = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})  # loopback, a free port
     plant = Plant.for_mission(mission)
-    channel = f"mamba-hil-{uuid.uuid4().hex[:8]}"
-    sim_bus = can.Bus(interface="inprocess", channel=channel)
-    daemon_bus = can.Bus(interface="inprocess", channel=channel)
+    sim_bus, daemon_bus = inprocess_pair(mission.lab.can)
     modules = EmulatedModules(mission.robot, plant, bus=sim_bus)
     # This run's own emulator, on a free loopback port: nobody is to discover it, and runs side by side
     # (sweeps, fault campaigns, the test suite's workers) would each try to bind the discovery port.
@@ -160,7 +155,7 @@ async def field_run(
     clock = LockstepClock(mission, plant, server, modules, lambda: received["n"], realtime=realtime,
                           pose_fault=pose_fault, mocap_delay=mocap_delay)
     daemon_end = daemon_bus if frame_loss is None else LossyBus(daemon_bus, lambda way: frame_loss(clock.t, way))
-    joint_bus = JointBus(joint_bus_spec(mission.robot), bus=daemon_end, clock=clock)
+    joint_bus = JointBus(joint_bus_spec(mission.robot), can_channel(mission.lab.can), bus=daemon_end, clock=clock)
     base = TimeBase(time.time_ns() if realtime else LOCKSTEP_START_EPOCH_NS, clock)
     start_s = base.start_epoch_ns * 1e-9
     # Frames stamped with the log's Unix time of the simulated moment: the capture writes them unchanged.
