@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import shutil
 import subprocess
 import sys
 import time
@@ -203,3 +204,39 @@ def test_can_player_replays_the_capture_frame_for_frame(demo_run, tmp_path):
     assert len(replayed) == len(_lines(log))
     original = list(can.LogReader(log))
     assert [f"{m.arbitration_id:03x}" for m in original] == [line.split("ID:")[1].split()[0] for line in replayed]
+
+
+def test_the_capture_names_the_labs_channel_and_marks_the_daemons_frames_sent(demo_run):
+    """Issue 24 §5: the channel a user knows (the lab's can.channel, not the in-process channel's own name),
+    the daemon's references Tx and the modules' status Rx."""
+    lab_channel = load_mission(CONFIG_DIR / "scenarios" / "hil_short.yaml").lab.can.channel
+    ref_ids = {DB.get_message_by_name(f"JointRef_{n:02d}").frame_id for n in range(1, 32)}
+    frames = list(can.LogReader(demo_run / run_folder.CAN_LOG_NAME))
+    assert {m.channel for m in frames} == {lab_channel}
+    assert {(m.arbitration_id in ref_ids, m.is_rx) for m in frames} == {(True, False), (False, True)}
+
+
+def _asc_directions(asc: str) -> set[tuple[str, str, str]]:
+    """(ASC channel, ID, direction) of every frame line of a Vector ASC file."""
+    rows = [line.split() for line in asc.splitlines()]
+    return {(r[1], r[2], r[3]) for r in rows if len(r) > 4 and r[3] in ("Tx", "Rx")}
+
+
+def _by_kind(rows: set[tuple[str, str, str]]) -> set[tuple[str, bool, str]]:
+    return {(channel, 0x201 <= int(frame_id, 16) <= 0x21F, direction) for channel, frame_id, direction in rows}
+
+
+def test_python_cans_logconvert_writes_an_asc_file_that_keeps_the_directions_apart(demo_run, tmp_path):
+    asc = tmp_path / "can.asc"
+    subprocess.run([sys.executable, "-m", "can.logconvert", str(demo_run / run_folder.CAN_LOG_NAME), str(asc)],
+                   check=True, timeout=300, capture_output=True)
+    # ASC channel 1 (vcan0 -> 0 -> 1); the earlier channel name gave ASC the in-process name's trailing digits
+    assert _by_kind(_asc_directions(asc.read_text())) == {("1", True, "Tx"), ("1", False, "Rx")}
+
+
+@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils' log2asc is not installed (apt-get install can-utils)")
+def test_can_utils_log2asc_keeps_the_directions_apart(demo_run):
+    lab_channel = load_mission(CONFIG_DIR / "scenarios" / "hil_short.yaml").lab.can.channel
+    out = subprocess.run(["log2asc", "-I", str(demo_run / run_folder.CAN_LOG_NAME), lab_channel],
+                         check=True, timeout=300, capture_output=True, text=True).stdout
+    assert _by_kind(_asc_directions(out)) == {("1", True, "Tx"), ("1", False, "Rx")}
