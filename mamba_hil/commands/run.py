@@ -13,6 +13,7 @@ from mamba_hil.commands.common import add_config_arguments, mission_from_args
 from mamba_hil.commands.startup import (
     StartupError,
     can_unavailable,
+    check_can_interface,
     check_resolvable,
     check_writable_dir,
     port_unavailable,
@@ -101,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
     if args.wait_for_start:
         control = mission.scenario.control.model_copy(update={"auto_start": False})
         mission = mission.with_scenario(mission.scenario.model_copy(update={"control": control}))
+    if not args.with_sim and lab.can.interface == "socketcan":  # state, bit rate, queue: before anything opens
+        for warning in check_can_interface(lab.can.channel, lab.can.bitrate, len(mission.robot.modules)):
+            LOG.warning("%s", warning)
     options = RealTimeOptions(gc_freeze=not args.no_gc_freeze, fifo_priority=args.rt_priority,
                               busy_wait=args.busy_wait, loop_cpu=args.loop_cpu)
     if args.loop_cpu is not None:  # before any helper process starts
