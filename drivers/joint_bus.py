@@ -3,6 +3,10 @@
 The driver is the last line of defence before the joints: every angle it sends is finite and within
 the spec's ``limit_rad``, whatever it is given. Received frames that are not valid status frames
 from configured modules are counted and dropped; nothing raises out of :meth:`JointBus.poll`.
+
+It meets a real interface's limits: a tick's references are paced into the transmit queue as it drains
+(:data:`PACING_BUDGET_S`), a module whose references the interface keeps refusing is reported
+(``references_missed``), and so is bus-off (``bus_off``, from the interface's error frames).
 """
 
 from __future__ import annotations
@@ -78,7 +82,6 @@ class _Track:
     counter: int = 0  # counter of the last reference sent
     status: ModuleStatus | None = None
     missed: int = 0
-    reached: float | None = None  # driver clock when the interface last took a reference for it
     refused_since: float | None = None  # driver clock of the first refused reference since the last one taken
 
 
@@ -164,7 +167,7 @@ class JointBus(CanEndpoint):
             track.counter = (track.counter + 1) % 256
             angle = 0.0 if joint_index is None else angles[joint_index]
             if self._send_paced(self.protocol.encode_reference(node_id, angle, enable, track.counter), give_up):
-                track.reached, track.refused_since = now, None
+                track.refused_since = None
             else:
                 self.stats.refused_references += 1
                 if track.refused_since is None:

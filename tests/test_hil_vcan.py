@@ -203,8 +203,8 @@ def test_killing_the_daemon_leaves_the_robot_straight_and_a_new_daemon_takes_ove
 
 def test_the_bus_going_down_mid_run_is_an_orderly_stop_and_nothing_crashes(scenario, tmp_path):
     """vcan0 taken down under both processes (a cut cable, a bus-off controller), then brought back:
-    the daemon counts the failed sends, finds every module silent, stops in order and exits with the
-    code of a fault stop (1)."""
+    the daemon counts the failed sends, finds every module's references missed, stops in order and exits with
+    the code of a fault stop (1)."""
     port = free_port()
     runs = tmp_path / "runs"
     sim = start_sim(scenario, port)
@@ -223,8 +223,11 @@ def test_the_bus_going_down_mid_run_is_an_orderly_stop_and_nothing_crashes(scena
         stop(daemon)
     assert daemon.returncode == 1, err[-3000:]  # a run ended by a fault: exit 1, not a crash
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["final_state"] == "stopped" and "module silent" in summary["stop_reason"], summary["stop_reason"]
+    # the references the interface refused for the modules' watchdog timeout (0.2 s) are missed before the
+    # modules count as silent (0.3 s): the earlier of the two stops the run
+    assert summary["final_state"] == "stopped" and "references missed" in summary["stop_reason"], summary["stop_reason"]
     assert summary["bus"]["tx_errors"] > 0  # the sends that found the interface down were counted, not fatal
+    assert summary["bus"]["refused_references"] > 0
     log = runlog.load(run_dir)
     assert log.complete and [m["state"] for m in log.channel("/state")][-2:] == ["stopping", "stopped"]
 
