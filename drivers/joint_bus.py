@@ -34,9 +34,9 @@ from mamba_vocabulary import FaultKind
 
 LOG = logging.getLogger(__name__)
 RECEIVED_KEPT = 2048  # statuses kept for take_received(): ~2 s of 18 modules at 50 Hz
-# How long one tick's references may take to get into the interface's transmit queue as it drains: a quarter
-# of the 50 Hz period. At 1 Mbit/s the 18 of Mamba take 1.7 ms on the wire (worst-case stuffing), so a queue
-# of 10 empties in time; what is still refused then is a missed reference.
+# How long a reference may wait for room in the interface's transmit queue, a quarter of the 50 Hz period: a
+# queue that drains frees a slot every frame time (95 µs at 1 Mbit/s); one that frees none for this long is
+# stuck (bus-off), and the rest of the tick's references are refused at once: missed references.
 PACING_BUDGET_S = 0.005
 BUS_NODE = 0  # the key of faults of the whole bus in faulty_modules() (module node IDs are 1..31)
 _MISSED = frozenset({FaultKind.REFERENCES_MISSED})
@@ -162,11 +162,13 @@ class JointBus(CanEndpoint):
         self.stats.clamped_references += clamped
         enable = bool(enable)
         now = self.clock()
-        give_up = self._pacing_deadline()
+        draining = True  # until a frame found no room for a whole pacing budget: the queue is stuck (bus-off)
         for node_id, track, joint_index in self._reference_slots:
             track.counter = (track.counter + 1) % 256
             angle = 0.0 if joint_index is None else angles[joint_index]
-            if self._send_paced(self.protocol.encode_reference(node_id, angle, enable, track.counter), give_up):
+            msg = self.protocol.encode_reference(node_id, angle, enable, track.counter)
+            draining = draining and self._send_paced(msg, self._pacing_deadline())
+            if draining:
                 track.refused_since = None
             else:
                 self.stats.refused_references += 1
@@ -175,7 +177,8 @@ class JointBus(CanEndpoint):
         return angles
 
     def _pacing_deadline(self) -> float:
-        """When this tick's references stop waiting for room: on the in-process wire's time, else the monotonic clock."""
+        """Until when a reference waits for room (a budget per frame, so that a computer too loaded to send a
+        burst in the budget still sends it): on the in-process wire's time, else the monotonic clock."""
         return (self._wire.now() if self._wire is not None else time.monotonic()) + self.pacing_s
 
     def _send_paced(self, msg: can.Message, give_up: float) -> bool:

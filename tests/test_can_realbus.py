@@ -66,6 +66,38 @@ def test_without_pacing_the_burst_overflows_the_queue(rig):
     assert bus.stats.refused_references == N - 11 and len(_references_heard(robot_end)) == 11
 
 
+class StallingBus(can.BusABC):
+    """The daemon's end on a computer that stalls for ``stall_s`` before its ``at``-th send of a burst (the wire
+    runs on meanwhile); a wrapper, as sim_plant.lossy_bus.LossyBus, over the in-process end in ``.bus``."""
+
+    def __init__(self, bus: InProcessBus, clock: SimClock, at: int, stall_s: float) -> None:
+        super().__init__(channel=bus.channel_info)
+        self.bus, self.clock, self.at, self.stall_s, self.sends = bus, clock, at, stall_s, 0
+
+    def send(self, msg, timeout=None):
+        self.sends += 1
+        if self.sends == self.at:
+            self.clock.t += self.stall_s
+        self.bus.send(msg, timeout=timeout)
+
+    def _recv_internal(self, timeout):
+        return self.bus.recv(timeout=timeout), False
+
+
+def test_a_stall_in_the_middle_of_a_burst_does_not_cost_the_rest_its_wait_for_room(rig):
+    """On a loaded computer a tick's burst may take longer than the pacing budget; each reference still waits
+    for room as the queue drains (a budget per frame), none is refused (one budget per burst refused 8 here)."""
+    _, robot_end, clock, channel = rig
+    daemon_end = InProcessBus(channel, clock=clock, txqueuelen=4)
+    try:
+        bus = JointBus(joint_bus_spec(ROBOT), bus=StallingBus(daemon_end, clock, at=6, stall_s=0.006))
+        bus.send_references(np.zeros(ROBOT.n_joints))
+        assert bus.stats.refused_references == 0
+        assert sorted(_references_heard(robot_end)) == sorted(bus.own_ids)
+    finally:
+        daemon_end.shutdown()
+
+
 class QueueFullBus(can.BusABC):
     """A socketcan-like interface whose queue refuses the first ``refusals`` sends with ENOBUFS, as python-can's
     socketcan does (at once, whatever the timeout)."""
