@@ -67,7 +67,7 @@ class ModuleHealth:
 
     joint_angles: np.ndarray  # measured phi_1..phi_{N-1}, NaN where never heard
     silent: tuple[int, ...] = ()  # configured node IDs not heard within the module timeout
-    faults: Mapping[int, frozenset[str]] = field(default_factory=dict)  # node ID -> active FaultKind values
+    faults: Mapping[int, frozenset[str]] = field(default_factory=dict)  # node ID (0: the bus) -> active FaultKind values
     fresh: np.ndarray | None = None  # per joint: measured just now (None: all are); stale ones are not judged stuck
 
 
@@ -84,6 +84,11 @@ class LoopStats:
     guidance_updates: int = 0
     commands_refused: int = 0
     ticks: int = 0
+
+
+def _fault_detail(node: int, kind: FaultKind) -> str:
+    """``module 3: leak``; node 0 is the bus itself (drivers.joint_bus.BUS_NODE): ``CAN bus: bus off``."""
+    return f"module {node}: {kind.text}" if node else f"CAN bus: {kind.text}"
 
 
 class ControlLoop:
@@ -306,11 +311,11 @@ class ControlLoop:
         self._joint_angles = np.where(believed, angles, np.where(known, self._refs, self._joint_angles))
         for node, kind in sorted(current - self._active_faults):
             response = getattr(responses, kind, responses.other)
-            self._fault(now, kind, response, node, f"module {node}: {kind.text}")
+            self._fault(now, kind, response, node or None, _fault_detail(node, kind))
             if worst is None or response == "abort":
-                worst = (response, f"module {node}: {kind.text}")
+                worst = (response, _fault_detail(node, kind))
         for node, kind in sorted(self._active_faults - current):
-            self._fault(now, kind.cleared, "info", node, f"module {node}: {kind.text} cleared")
+            self._fault(now, kind.cleared, "info", node or None, f"{_fault_detail(node, kind)} cleared")
         self._active_faults = current
         if worst is not None and not self.lifecycle.finished:
             response, detail = worst

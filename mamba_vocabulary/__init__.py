@@ -104,6 +104,9 @@ class FaultKind(StrEnum):
     POSE_REBASELINED = "pose_rebaselined"  # the mocap clock restarted (a new QTM measurement): judged afresh
     MOCAP_FROZEN = "mocap_frozen"  # the pose does not move while the robot swims
     MOCAP_IMPLAUSIBLE = "mocap_implausible"  # poses keep coming, none of them one the robot can have made
+    # found by the daemon's CAN driver (drivers.joint_bus): the references do not reach a module, or any
+    REFERENCES_MISSED = "references_missed", True  # the interface refused them for the module's watchdog timeout
+    BUS_OFF = "bus_off", True  # the CAN interface went bus-off (an error frame with CAN_ERR_BUSOFF); node 0: the bus
 
     @property
     def cleared(self) -> str:

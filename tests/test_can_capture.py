@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import shutil
 import subprocess
 import sys
 import time
@@ -19,7 +20,7 @@ from drivers.can_capture import FrameLog
 from drivers.joint_bus import JointBus
 from drivers.joint_protocol import DBC_PATH
 from mamba_hil import run_folder
-from mamba_hil.can_wiring import joint_bus_spec
+from mamba_hil.can_wiring import MAX_NODES, joint_bus_spec
 from mamba_hil.config import CONFIG_DIR, load_mission, load_robot
 from sim_plant.joint_modules import EmulatedModules
 
@@ -32,6 +33,9 @@ class StillPlant:  # test double: joints that stay where they are
     def set_mode(self, joint, mode): ...
     def joint_angles(self):
         return np.zeros(ROBOT.n_joints)
+
+
+FRAME_4_S, FRAME_7_S = 95e-6, 125e-6  # a reference and a status frame at 1 Mbit/s, worst-case stuffing
 
 
 def _lines(path: Path) -> list[str]:
@@ -48,7 +52,7 @@ def capture_traffic(tmp_path, handed_over: bool, log_offset: float) -> tuple[Pat
     now = {"t": 0.0}
     channel = f"capture-{uuid.uuid4().hex}"
     daemon_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"])
-    modules_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"])
+    modules_end = can.Bus(interface="inprocess", channel=channel, clock=lambda: now["t"], txqueuelen=MAX_NODES)
     bus = JointBus(joint_bus_spec(ROBOT), bus=daemon_end, clock=lambda: now["t"])
     modules = EmulatedModules(ROBOT, StillPlant(), bus=modules_end)
     log = tmp_path / ("handed-over.log" if handed_over else "can.log")
@@ -62,6 +66,9 @@ def capture_traffic(tmp_path, handed_over: bool, log_offset: float) -> tuple[Pat
             modules.tick(now["t"])
             if frame_log is not None:
                 frame_log.write(bus.take_captured())
+        modules_end.wait_idle(1.0)  # the last tick's status frames finish on the wire
+        if frame_log is not None:
+            frame_log.write(bus.take_captured())
         written = bus.stop_capture() if frame_log is None else frame_log.close()
     finally:
         bus.close()
@@ -78,7 +85,9 @@ def test_every_frame_of_both_ends_is_in_the_log_with_its_send_time_on_the_log_cl
     assert written == len(lines) == sent == 50 * 2 * len(ROBOT.modules)
     stamps = [_stamp(line) for line in lines]
     assert stamps == sorted(stamps)
-    assert stamps[0] == pytest.approx(log_offset, abs=1e-6) and stamps[-1] == pytest.approx(log_offset + 0.98, abs=1e-6)
+    # each frame stamped when its last bit is on the wire: the tick's time + the frames before it and its own
+    assert stamps[0] == pytest.approx(log_offset + FRAME_4_S, abs=1e-6)
+    assert log_offset + 0.98 < stamps[-1] < log_offset + 0.98 + 2 * len(ROBOT.modules) * FRAME_7_S
     ids = [int(line.split()[2].split("#")[0], 16) for line in lines]
     first_tick = ids[: 2 * len(ROBOT.modules)]
     assert first_tick == [DB.get_message_by_name(f"JointRef_{m.node_id:02d}").frame_id for m in ROBOT.modules] + [
@@ -160,13 +169,19 @@ def test_the_run_folder_holds_every_frame_on_the_mcap_clock(demo_run):
 
     summary = json.loads((demo_run / "summary.json").read_text())
     lines = _lines(demo_run / run_folder.CAN_LOG_NAME)
-    assert len(lines) == summary["can_log_frames"] == summary["bus"]["tx"] + summary["modules"]["tx"] > 0
-    # The references of each tick leave at the tick's time, which the MCAP's /joint_refs records.
+    sent = summary["bus"]["tx"] + summary["modules"]["tx"]
+    # every frame that was on the wire when the run ended: the last tick's status may still have been queued
+    assert len(lines) == summary["can_log_frames"] and 0 <= sent - len(lines) <= len(ROBOT.modules)
+    # The references of each tick reach the wire one after the other from the tick's time, which the MCAP's
+    # /joint_refs records: the k-th of a tick is stamped k frame times after it (its last bit on the wire).
     ref_ids = {DB.get_message_by_name(f"JointRef_{n:02d}").frame_id for n in range(1, 32)}
-    ref_times = sorted({_stamp(line) for line in lines if int(line.split()[2].split("#")[0], 16) in ref_ids})
+    ref_times = [_stamp(line) for line in lines if int(line.split()[2].split("#")[0], 16) in ref_ids]
     with (demo_run / "run.mcap").open("rb") as f:
         mcap_times = [message.log_time * 1e-9 for _, _, message in make_reader(f).iter_messages(topics=["/joint_refs"])]
-    assert ref_times == pytest.approx(mcap_times, abs=1e-6)
+    n = len(ROBOT.modules)
+    assert len(ref_times) == n * len(mcap_times)
+    expected = [t + (k + 1) * FRAME_4_S for t in mcap_times for k in range(n)]
+    assert ref_times == pytest.approx(expected, abs=3e-6)  # the log's microseconds, of a Unix time
 
 
 def test_cantools_decodes_every_line_of_the_capture(demo_run):
@@ -189,3 +204,39 @@ def test_can_player_replays_the_capture_frame_for_frame(demo_run, tmp_path):
     assert len(replayed) == len(_lines(log))
     original = list(can.LogReader(log))
     assert [f"{m.arbitration_id:03x}" for m in original] == [line.split("ID:")[1].split()[0] for line in replayed]
+
+
+def test_the_capture_names_the_labs_channel_and_marks_the_daemons_frames_sent(demo_run):
+    """Issue 24 §5: the channel a user knows (the lab's can.channel, not the in-process channel's own name),
+    the daemon's references Tx and the modules' status Rx."""
+    lab_channel = load_mission(CONFIG_DIR / "scenarios" / "hil_short.yaml").lab.can.channel
+    ref_ids = {DB.get_message_by_name(f"JointRef_{n:02d}").frame_id for n in range(1, 32)}
+    frames = list(can.LogReader(demo_run / run_folder.CAN_LOG_NAME))
+    assert {m.channel for m in frames} == {lab_channel}
+    assert {(m.arbitration_id in ref_ids, m.is_rx) for m in frames} == {(True, False), (False, True)}
+
+
+def _asc_directions(asc: str) -> set[tuple[str, str, str]]:
+    """(ASC channel, ID, direction) of every frame line of a Vector ASC file."""
+    rows = [line.split() for line in asc.splitlines()]
+    return {(r[1], r[2], r[3]) for r in rows if len(r) > 4 and r[3] in ("Tx", "Rx")}
+
+
+def _by_kind(rows: set[tuple[str, str, str]]) -> set[tuple[str, bool, str]]:
+    return {(channel, 0x201 <= int(frame_id, 16) <= 0x21F, direction) for channel, frame_id, direction in rows}
+
+
+def test_python_cans_logconvert_writes_an_asc_file_that_keeps_the_directions_apart(demo_run, tmp_path):
+    asc = tmp_path / "can.asc"
+    subprocess.run([sys.executable, "-m", "can.logconvert", str(demo_run / run_folder.CAN_LOG_NAME), str(asc)],
+                   check=True, timeout=300, capture_output=True)
+    # ASC channel 1 (vcan0 -> 0 -> 1); the earlier channel name gave ASC the in-process name's trailing digits
+    assert _by_kind(_asc_directions(asc.read_text())) == {("1", True, "Tx"), ("1", False, "Rx")}
+
+
+@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils' log2asc is not installed (apt-get install can-utils)")
+def test_can_utils_log2asc_keeps_the_directions_apart(demo_run):
+    lab_channel = load_mission(CONFIG_DIR / "scenarios" / "hil_short.yaml").lab.can.channel
+    out = subprocess.run(["log2asc", "-I", str(demo_run / run_folder.CAN_LOG_NAME), lab_channel],
+                         check=True, timeout=300, capture_output=True, text=True).stdout
+    assert _by_kind(_asc_directions(out)) == {("1", True, "Tx"), ("1", False, "Rx")}
