@@ -191,7 +191,7 @@ class SimFaultKind(StrEnum):
     MOCAP_NEW_MEASUREMENT = "mocap_new_measurement", "mocap"  # numbering and timestamps restart (QTM's New)
     POSE_DROPOUT = "pose_dropout", "mocap", "s"  # the head body lost for value s
     LATENCY_SPIKE = "latency_spike", "mocap", "s"  # the stream stalls for value s, then delivers late
-    BUS_OFF = "bus_off", "bus", "s"  # the modules' controller bus-off for value s
+    BUS_OFF = "bus_off", "bus", "s", False, FaultKind.BUS_OFF  # every controller on the bus bus-off for value s
     CAN_BURST = "can_burst", "bus", "s"  # every frame lost, both ways, for value s
     CAN_RANDOM = "can_random", "bus", "s"  # a fifth of the frames lost at random, both ways, for value s
 

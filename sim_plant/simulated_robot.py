@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import can
 
 from drivers.can_endpoint import open_bus
-from drivers.inprocess_bus import InProcessBus
+from drivers.inprocess_bus import InProcessBus, inject_bus_off
 from mamba_hil.can_wiring import can_channel
 from mamba_hil.config import Mission
 from mamba_hil.config.lab import QtmSpec
@@ -65,8 +65,6 @@ class SimulatedRobot:
             if bus_channel is None:
                 raise UnsupportedFault("sim.faults: bus_off needs the in-process CAN bus (lockstep, run --with-sim): "
                                        "a SocketCAN interface does not go bus-off on request")
-            from drivers.inprocess_bus import inject_bus_off  # the canbus branch's model of a controller
-            self._inject_bus_off = inject_bus_off
         if loses_frames(faults):
             if lossy is None:
                 raise UnsupportedFault("sim.faults: CAN frame loss needs the modules' end of the bus to be a LossyBus")
@@ -112,7 +110,7 @@ class SimulatedRobot:
         """The faults due at ``t``, then the modules' tick: references in, servo commands, status out."""
         for fault in self.schedule.due(t):
             if fault.kind is SimFaultKind.BUS_OFF:
-                self._inject_bus_off(self._bus_channel, fault.value)
+                inject_bus_off(self._bus_channel, fault.value)
             elif fault.kind is SimFaultKind.ANGLE_OFFSET:
                 self.modules.offset_angle(fault.node, fault.value)
             else:

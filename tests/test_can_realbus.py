@@ -170,10 +170,10 @@ def test_a_bus_off_in_lockstep_ends_the_run_in_the_named_fault_within_2_s(tmp_pa
     mission = mission.with_scenario(mission.scenario.model_copy(update={"duration_s": 8.0}))
     at = {"t": None}
 
-    def on_tick(t, core, modules):
+    def on_tick(t, core, robot):
         if at["t"] is None and core.loop.state.value == "running" and t > 3.0:
             at["t"] = t
-            inject_bus_off(modules.bus.channel_id, 1.0)
+            inject_bus_off(robot.modules.bus.channel_id, 1.0)
 
     result = asyncio.run(field_run(mission, tmp_path, on_tick=on_tick))
     s = result.summary
