@@ -182,6 +182,18 @@ class ControlLoop:
         self._fault(now, FaultKind.NON_FINITE, "abort", None, stop.text)
         self._go(State.ABORTED, now, stop)
 
+    def lose_log(self, now: float, detail: str) -> None:
+        """The run log can no longer be written: ``control.fault_response.log_lost`` (stop or abort); a run
+        not yet moving just ends. Once per run; a stop under way keeps its reason."""
+        if self.lifecycle.finished:
+            return
+        stop, response = Stop(StopReason.LOG_LOST, detail), self.control.fault_response.log_lost
+        self._fault(now, FaultKind.LOG_LOST, response, None, stop.text)
+        if response == Command.ABORT:
+            self._go(State.ABORTED, now, stop)
+        elif self.state != State.STOPPING:
+            self._go(State.STOPPING if self.state == State.RUNNING else State.STOPPED, now, stop)
+
     def _fault(self, now: float, kind: str, severity: str, node: int | None, message: str) -> None:
         self.sink.write(ch.FAULTS, {"t": now, "kind": kind, "severity": severity, "node_id": node, "message": message}, now)
 

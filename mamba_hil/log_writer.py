@@ -16,6 +16,11 @@ the frames an in-process bus carried, written into ``can.log`` by the writer wit
 On one core the writer's code runs in the run's process instead (:func:`own_process_by_default`): the
 same file, the old costs, and a kill loses what the recorder's flush interval says.
 
+A file that cannot be written (a full disk, a file-size limit, an I/O error) loses the log: the writer
+says so in one line (:class:`LogLost`) and ends, the file kept as far as it got; :attr:`LogWriter.failure`
+then holds that line, and the run's process treats the loss as a fault (``control.fault_response.log_lost``,
+:mod:`mamba_hil.runners.session`).
+
 What a kill loses: if the run's process dies, even by SIGKILL, the writer reads the end of the pipe,
 writes every record it was sent and completes the file, so the log loses at most the tick in
 progress. If both die at once (SIGKILL to the process group), the file holds what was last flushed, at
@@ -26,6 +31,7 @@ order and closes the log; the writer ends with it.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import logging
 import math
@@ -50,6 +56,7 @@ from mamba_hil.runlog import RunLog
 LOG = logging.getLogger(__name__)
 PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux's default maximum): seconds of records while the writer starts
 CLOSE_TIMEOUT_S = 60.0  # how long close() waits for the writer to complete the file
+WRITER_END_S = 1.0  # how long a writer whose pipe broke is given to end (it is ending: its account is in the pipe)
 KEPT_MESSAGES_MAX = 100_000  # decoded messages kept for the figures (~80 MB; fig7's run: 12,600)
 
 
@@ -78,6 +85,14 @@ class FrameSink(Protocol):
     def write(self, frames: list) -> None: ...
 
     def close(self) -> int: ...
+
+
+class LogLost(Exception):
+    """A file of the run's log cannot be written; the text is one line naming the file and the error."""
+
+    @classmethod
+    def of(cls, what: str, exc: OSError) -> "LogLost":
+        return cls(f"cannot write {what}: {exc.strerror or exc}")
 
 
 class LogFile:
@@ -160,27 +175,52 @@ class _Writing:
         self.log = LogFile(path, start_epoch_ns, ch.FIGURE_CHANNELS if draws_figures else ())
         self.frame_log = frame_log
         self.frames: FrameSink | None = None
+        self.can_log_name = ""  # the CAN capture's file, once opened
         self.closed = False
         self.figures_dir: str | None = None
 
     def apply(self, ops: list[tuple]) -> None:
+        """Carry out ``ops``; LogLost if a file cannot be written."""
         for op in ops:
-            if op[0] == Op.RECORD:
-                self.log.add(*op[1:])
-            elif op[0] == Op.CAN_FRAMES and self.frames is not None:
-                self.frames.write(op[1])
-            elif op[0] == Op.FLUSH:
-                self.log.flush()
-            elif op[0] == Op.CAN_LOG and self.frame_log is not None:
-                self.frames = self.frame_log(*op[1:])
-            elif op[0] == Op.CLOSE:
-                self.closed, self.figures_dir = True, op[1]
+            try:
+                self._apply(op)
+            except OSError as exc:
+                can = op[0] in (Op.CAN_LOG, Op.CAN_FRAMES)
+                raise LogLost.of(self.can_log_name if can else self.log.path.name, exc) from None
+
+    def _apply(self, op: tuple) -> None:
+        if op[0] == Op.RECORD:
+            self.log.add(*op[1:])
+        elif op[0] == Op.CAN_FRAMES and self.frames is not None:
+            self.frames.write(op[1])
+        elif op[0] == Op.FLUSH:
+            self.log.flush()
+        elif op[0] == Op.CAN_LOG and self.frame_log is not None:
+            self.can_log_name = Path(op[1]).name
+            self.frames = self.frame_log(*op[1:])
+        elif op[0] == Op.CLOSE:
+            self.closed, self.figures_dir = True, op[1]
 
     def finish(self) -> dict[str, Any]:
-        """Complete the files; the report."""
-        report = self.log.close()
-        report["can_frames"] = None if self.frames is None else self.frames.close()
+        """Complete the files; the report. LogLost if one cannot be completed (then both are let go)."""
+        try:
+            report = self.log.close()
+        except OSError as exc:
+            self.abandon()
+            raise LogLost.of(self.log.path.name, exc) from None
+        try:
+            report["can_frames"] = None if self.frames is None else self.frames.close()
+        except OSError as exc:
+            raise LogLost.of(self.can_log_name, exc) from None
         return report
+
+    def abandon(self) -> None:
+        """After a LogLost: let go of the files as they are on disk (readable up to their last complete part)."""
+        self.log.recorder.abandon()
+        frames, self.frames = self.frames, None
+        if frames is not None:
+            with contextlib.suppress(OSError):
+                frames.close()
 
 
 def _figures_report(draw_figures: DrawFigures, writing: _Writing) -> dict[str, Any]:
@@ -200,13 +240,23 @@ def serve(path: str, start_epoch_ns: int, source: BinaryIO, reply: BinaryIO,
     CLOSE asks for them, and a second report says how that went."""
     writing = _Writing(path, start_epoch_ns, frame_log, draw_figures is not None)
     try:
-        while not writing.closed:
-            ops = log_pipe.read(source)
-            if ops is None:
-                break  # the run's process ended without CLOSE (it died): keep what it sent
-            writing.apply(ops)
-    finally:
-        _report(reply, writing.finish())
+        try:
+            while not writing.closed:
+                ops = log_pipe.read(source)
+                if ops is None:
+                    break  # the run's process ended without CLOSE (it died): keep what it sent
+                writing.apply(ops)
+        except LogLost:
+            raise
+        except BaseException:  # a bug: the file completed all the same, then the traceback
+            _report(reply, writing.finish())
+            raise
+        report = writing.finish()
+    except LogLost as lost:  # one line for the run's process, which acts on it; this process ends
+        writing.abandon()
+        _report(reply, {"error": str(lost)})
+        return
+    _report(reply, report)
     if writing.figures_dir is not None and draw_figures is not None:
         _report(reply, _figures_report(draw_figures, writing))
 
@@ -233,8 +283,8 @@ class LogWriter(CheckedChannels):
 
     ``counts`` holds the messages per channel: the run's own channels as sent, and after :meth:`close`
     every channel the file holds (the Foxglove view's too). ``view_errors`` counts the view's failures.
-    A writer that died is reported once in the service log; the run goes on without a log rather than
-    stop (``failed``). ``frame_log`` and ``draw_figures`` serve the in-process mode as they serve the
+    A log that is lost (a file that cannot be written, a writer that died) is reported once in the
+    service log, and :attr:`failure` says why in one line; what the run then does is its own choice. ``frame_log`` and ``draw_figures`` serve the in-process mode as they serve the
     writer's process (:mod:`mamba_hil.runners.log_process` gives both). ``mirror`` (the live view) is
     told of the run's start, then handed every batch the writer gets.
     """
@@ -248,7 +298,7 @@ class LogWriter(CheckedChannels):
         self.counts: dict[str, int] = dict.fromkeys([*ch.SCHEMAS, *FOXGLOVE_SCHEMAS], 0)
         self.view_errors = 0
         self.can_frames: int | None = None  # frames the writer put into the CAN log (after close)
-        self.failed = False
+        self.failure: str | None = None  # why the log is lost, once it is (one line)
         self._figures_pending = False
         self._flush_interval_s = flush_interval_s
         self._last_flush = -math.inf
@@ -272,6 +322,11 @@ class LogWriter(CheckedChannels):
             fcntl.fcntl(self._pipe.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
         except OSError:  # above /proc/sys/fs/pipe-max-size: the default capacity will do
             pass
+
+    @property
+    def failed(self) -> bool:
+        """Whether the log is lost (:attr:`failure`)."""
+        return self.failure is not None
 
     def _add(self, channel: str, data: bytes, t: float, derive: bool = True) -> None:
         self._ops.append((Op.RECORD, channel, data, t, derive))
@@ -309,13 +364,13 @@ class LogWriter(CheckedChannels):
             self._ops.append((Op.CLOSE, None if figures_dir is None else str(figures_dir)))
             self._send()
             if self._local is not None:
-                report: dict[str, Any] | None = self._local.finish()
+                report: dict[str, Any] | None = None if self.failed else self._finish_local()
             else:
                 try:
                     self._pipe.close()
                 except OSError:
                     pass
-                report = self._read_report()
+                report = self._writers_report()
             if report is not None:
                 self.counts, self.view_errors = report["counts"], report["view_errors"]
                 self.can_frames = report["can_frames"]
@@ -333,7 +388,7 @@ class LogWriter(CheckedChannels):
                 return None
             report: dict[str, Any] | None = _figures_report(self._draw_figures, self._local)
         else:
-            report = self._read_report()
+            report = self._writers_report()
         self._end()
         if report is None:
             return None
@@ -342,12 +397,41 @@ class LogWriter(CheckedChannels):
             return None
         return report["figures"]
 
+    def _finish_local(self) -> dict[str, Any] | None:
+        assert self._local is not None
+        try:
+            return self._local.finish()
+        except LogLost as lost:
+            self._fail(str(lost))
+            return None
+
     def _read_report(self) -> dict[str, Any] | None:
         try:
             return pickle.load(self._reply)  # noqa: S301 - our own child's report
         except (EOFError, OSError, pickle.UnpicklingError):
-            self._fail("the log writer ended without its report")
             return None
+
+    def _writers_report(self) -> dict[str, Any] | None:
+        """The writer's next report; None (the log lost, and why) if it sent none or one of a lost file."""
+        report = self._read_report()
+        if report is None:
+            self._fail("the log writer ended without its report")
+        elif "error" in report:
+            self._fail(report["error"])
+            return None
+        return report
+
+    def _why_the_writer_ended(self) -> str:
+        """A writer that stopped reading the pipe is ending: its own account of a file it could not write,
+        else how it ended."""
+        try:
+            status = self._process.wait(timeout=WRITER_END_S)
+        except subprocess.TimeoutExpired:
+            return "the log writer stopped reading its pipe"
+        report = self._read_report()  # it has ended: what it sent is in the pipe, nothing blocks
+        if report is not None and "error" in report:
+            return report["error"]
+        return f"the log writer ended (exit status {status})"
 
     def _end(self) -> None:
         if self._local is not None:
@@ -375,16 +459,19 @@ class LogWriter(CheckedChannels):
         if self.failed:
             return
         if self._local is not None:
-            self._local.apply(ops)
+            try:
+                self._local.apply(ops)
+            except LogLost as lost:
+                self._local.abandon()
+                self._fail(str(lost))
             return
         try:
             self._pipe.write(batch)
             self._pipe.flush()
         except (BrokenPipeError, OSError, ValueError):
-            self._fail("the log writer is gone")
+            self._fail(self._why_the_writer_ended())
 
     def _fail(self, why: str) -> None:
-        if not self.failed:
-            self.failed = True
-            status = None if self._local is not None else self._process.poll()
-            LOG.error("%s: %s is incomplete (exit status %s)", why, self.path, status)
+        if self.failure is None:
+            self.failure = why
+            LOG.error("the run log is lost: %s (what %s holds is kept as far as it got)", why, self.path.parent)

@@ -10,6 +10,7 @@ loses at most that much. A message that does not fit its channel's schema is not
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import threading
@@ -198,6 +199,14 @@ class RunRecorder(CheckedChannels):
             try:
                 self._writer.finish()
             finally:
+                self._file.close()
+
+    def abandon(self) -> None:
+        """After a write failed (a full disk): stop writing and let go of the file as it is on disk, readable
+        up to its last complete chunk."""
+        with self._lock:
+            self._closed = True
+            with contextlib.suppress(OSError):  # the buffered rest cannot be written either
                 self._file.close()
 
     def __enter__(self) -> "RunRecorder":

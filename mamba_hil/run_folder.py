@@ -3,10 +3,14 @@
 A folder holds ``config.yaml`` (everything the run used, every default filled in), ``run.mcap``
 (:mod:`mamba_hil.recording`), ``can.log`` (every frame on the joint bus, candump -L format),
 ``summary.json`` and the plots (:mod:`mamba_hil.plots`).
+
+A disk that fills during a run still gets the run's summary: :func:`reserve_summary` takes room for it at
+the run's start (``summary.json.reserved``), which :func:`write_summary` then writes over.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -25,7 +29,9 @@ from mamba_hil.runlog import LOG_NAME
 CONFIG_NAME = "config.yaml"
 CAN_LOG_NAME = "can.log"
 SUMMARY_NAME = "summary.json"
-__all__ = ["CAN_LOG_NAME", "CONFIG_NAME", "LOG_NAME", "SUMMARY_NAME", "create", "resolved_config", "write_config", "write_summary"]
+SUMMARY_RESERVE_BYTES = 64 * 1024  # a summary is a few KiB; a long run's list of mode switches adds ~0.2 KiB each
+__all__ = ["CAN_LOG_NAME", "CONFIG_NAME", "LOG_NAME", "SUMMARY_NAME", "create", "reserve_summary", "resolved_config",
+           "write_config", "write_summary"]
 
 
 def _safe_name(name: str) -> str:
@@ -73,10 +79,44 @@ def write_config(folder: Path | str, mission: Mission) -> Path:
     return _write_atomically(Path(folder) / CONFIG_NAME, text)
 
 
+def _reservation(folder: Path | str) -> Path:
+    return Path(folder) / (SUMMARY_NAME + ".reserved")
+
+
+def reserve_summary(folder: Path | str) -> None:
+    """Take ``SUMMARY_RESERVE_BYTES`` on the disk for the folder's summary (allocated blocks, which
+    :func:`write_summary` writes over): the summary of a run whose disk filled is still written. Nothing if
+    the disk is already too full."""
+    path = _reservation(folder)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            os.posix_fallocate(fd, 0, SUMMARY_RESERVE_BYTES)
+        finally:
+            os.close(fd)
+    except OSError:
+        with contextlib.suppress(OSError):
+            path.unlink()
+
+
 def write_summary(folder: Path | str, summary: dict[str, Any]) -> Path:
-    """``folder/summary.json``. NaN and infinities become null, numpy values plain numbers."""
+    """``folder/summary.json``, into the room :func:`reserve_summary` took, if it did. NaN and infinities
+    become null, numpy values plain numbers. OSError if it cannot be written (nothing is left behind)."""
     text = json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n"
-    return _write_atomically(Path(folder) / SUMMARY_NAME, text)
+    reserved = _reservation(folder)
+    target = Path(folder) / SUMMARY_NAME
+    if not reserved.exists():
+        return _write_atomically(target, text)
+    try:
+        with open(reserved, "r+b") as f:  # over blocks allocated at the start: no new room needed
+            f.write(text.encode("utf-8"))
+            f.truncate()
+        os.replace(reserved, target)
+    except OSError:
+        with contextlib.suppress(OSError):
+            reserved.unlink()
+        raise
+    return target
 
 
 def _plain(value: Any) -> Any:
@@ -100,6 +140,11 @@ def _plain(value: Any) -> Any:
 
 def _write_atomically(path: Path, text: str) -> Path:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     return path

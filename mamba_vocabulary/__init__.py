@@ -97,6 +97,7 @@ class FaultKind(StrEnum):
     NON_FINITE = "non_finite"  # the plant or the estimate became NaN/inf
     COMMAND_REFUSED = "command_refused"  # a command the state does not allow
     LOG_REJECTED = "log_rejected"  # a message the run log refused (mamba_hil.recording)
+    LOG_LOST = "log_lost"  # the run log cannot be written (a full disk, a file-size limit, its writer gone)
 
     @property
     def cleared(self) -> str:
@@ -140,6 +141,7 @@ class StopReason(StrEnum):
     POSE_LOST = "pose_lost", ExitCode.FAULT, True, "pose lost for {detail}"
     ESTIMATE_NON_FINITE = "estimate_non_finite", ExitCode.FAULT, True, "estimate not finite: {detail}"
     PLANT_NON_FINITE = "plant_non_finite", ExitCode.FAULT, True, "plant state not finite: {detail}"
+    LOG_LOST = "log_lost", ExitCode.FAULT, True, "run log lost: {detail}"
 
     @property
     def mission_end(self) -> bool:

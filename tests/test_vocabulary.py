@@ -129,6 +129,14 @@ def _plant_non_finite(mission):
     return r.loop
 
 
+def _log_lost(mission):
+    r = Robot(mission)
+    r.run(1.0, until=lambda loop: loop.state == State.RUNNING)
+    r.loop.lose_log(r.t, "cannot write run.mcap: No space left on device")  # what the daemon's core calls
+    r.run(2.0)
+    return r.loop
+
+
 DRIVERS = {
     StopReason.PATH_END: (_path_end, ExitCode.OK),
     StopReason.OPERATOR_STOP: (_operator(Command.STOP), ExitCode.OK),
@@ -139,6 +147,7 @@ DRIVERS = {
     StopReason.POSE_LOST: (_pose_lost, ExitCode.FAULT),
     StopReason.ESTIMATE_NON_FINITE: (_estimate_non_finite, ExitCode.FAULT),
     StopReason.PLANT_NON_FINITE: (_plant_non_finite, ExitCode.FAULT),
+    StopReason.LOG_LOST: (_log_lost, ExitCode.FAULT),
 }
 
 
@@ -186,9 +195,10 @@ def test_the_can_fault_bits_are_the_status_bit_faults():
     assert all(k.is_module_fault for k in FAULT_SIGNALS.values())
 
 
-def test_fault_response_has_one_key_per_module_fault():
-    assert set(FaultResponse.model_fields) == {k.value for k in FaultKind.module_faults()} | {"other"}
+def test_fault_response_has_one_key_per_module_fault_and_the_lost_log():
+    assert set(FaultResponse.model_fields) == {k.value for k in FaultKind.module_faults()} | {"other", FaultKind.LOG_LOST}
     assert FaultResponse().leak == "abort" and FaultResponse().module_silent == "stop"
+    assert FaultResponse().log_lost == "stop"
 
 
 def test_the_log_schema_names_the_vocabulary():

@@ -205,13 +205,15 @@ Response = Literal[Command.STOP.value, Command.ABORT.value]
 ABORTING_FAULTS = frozenset({FaultKind.LEAK})  # by default water in a module aborts; every other fault stops
 
 # What a module fault leads to: an orderly stop (gait winds down) or an abort (zero at once). One key
-# per module fault of the vocabulary, and ``other`` for a fault bit a newer firmware may add.
+# per module fault of the vocabulary, ``other`` for a fault bit a newer firmware may add, and ``log_lost``
+# for the run log that can no longer be written (mamba_hil.log_writer: a full disk, its writer gone).
 FaultResponse = create_model(
     "FaultResponse",
     __base__=StrictModel,
     __doc__="What each module fault leads to: stop (the gait winds down) or abort (zero references at once).",
     **{kind.value: (Response, "abort" if kind in ABORTING_FAULTS else "stop") for kind in FaultKind.module_faults()},
     other=(Response, "stop"),
+    log_lost=(Response, "stop"),
 )
 
 

@@ -2,10 +2,16 @@
 
 The real-time runner (:mod:`mamba_hil.runners.daemon`) ticks it on the monotonic clock; the lockstep demo
 ticks it on the simulated clock. Either way the same code talks to the same drivers.
+
+A run whose log is lost (a full disk, its writer gone: :attr:`mamba_hil.log_writer.LogWriter.failure`) is not
+driven on blind: the loss is a fault with ``control.fault_response.log_lost`` (stop by default). What
+cannot be written at the end (the summary, the figures, the CAN capture) is one line in the service log
+each; the summary keeps room on the disk from the run's start (:func:`mamba_hil.run_folder.reserve_summary`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,6 +24,7 @@ from mamba_hil import run_folder
 from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from drivers.can_capture import FrameLog
+from mamba_hil.commands.startup import StartupError
 from mamba_hil.log_writer import BatchSink, LogWriter
 from mamba_hil.runners import log_process
 from mamba_hil.run_outputs import HeldOutputs, Observer, RunOutputs
@@ -26,6 +33,7 @@ from mamba_vocabulary.samples import PoseSample
 from mamba_hil.summary import judge
 from mamba_hil.timebase import TimeBase
 
+LOG = logging.getLogger(__name__)
 TELEMETRY_EVERY = 5  # ticks between status telemetry messages (10 Hz at 50 Hz)
 FRESH_STATUS_PERIODS = 2.5  # a measured angle older than this many status periods is not judged (stuck joints)
 
@@ -108,15 +116,22 @@ class DaemonCore:
         self._pending_pose_arrival: float | None = None
         self._vertical_refs = [0.0] * sum(1 for m in mission.robot.modules if m.axis == "vertical")
         self._ticks = 0
+        self._log_lost = False
         self.last_command: JointCommand | None = None
 
     @classmethod
     def in_new_run_folder(cls, mission: Mission, runs_dir: Path, bus, time_base: TimeBase,
                           telemetry: Telemetry | None = None, observers: Sequence[Observer] = (),
                           live_view: BatchSink | None = None) -> "DaemonCore":
-        """A run folder under ``runs_dir`` with the run's configuration, and the core that logs into it."""
-        run_dir = run_folder.create(runs_dir, mission.name)
-        run_folder.write_config(run_dir, mission)
+        """A run folder under ``runs_dir`` with the run's configuration, and the core that logs into it; a
+        StartupError (one line) if the folder cannot be written."""
+        try:
+            run_dir = run_folder.create(runs_dir, mission.name)
+            run_folder.reserve_summary(run_dir)
+            run_folder.write_config(run_dir, mission)
+        except OSError as exc:
+            raise StartupError(f"cannot write a run folder in {runs_dir}: {exc.strerror or exc}: "
+                               "free some space there or choose another runs directory") from None
         return cls(mission, run_dir, bus, time_base, telemetry, observers, live_view)
 
     # ----- inputs ----------------------------------------------------------------------------
@@ -162,6 +177,9 @@ class DaemonCore:
         """One control period on the module status read so far: the runner reads the bus while it waits
         for the deadline (``bus.poll``), and what came in the last moment is read here, after the
         references are out, so that a burst of status frames never delays them."""
+        if self.recorder.failure is not None and not self._log_lost:
+            self._log_lost = True
+            self.loop.lose_log(now, self.recorder.failure)
         command = self.loop.tick(now, self.health())
         sent = self.bus.send_references(command.horizontal, command.enable)
         if self._pending_pose_arrival is not None:
@@ -204,7 +222,11 @@ class DaemonCore:
         self._held.release()
         self.recorder.add_can_frames(self.bus.take_captured())
         self.outputs.close(figures_dir=self.run_dir)  # the log writer draws the figures from the file next
-        captured = self.bus.stop_capture()
+        try:
+            captured = self.bus.stop_capture()
+        except OSError as exc:  # a capture of this process (not an in-process bus) on a full disk
+            LOG.error("the CAN capture %s is incomplete: %s", self.run_dir / run_folder.CAN_LOG_NAME, exc.strerror or exc)
+            captured = None
         summary = {
             "scenario": self.mission.name,
             **self.loop.summary.result(),
@@ -219,12 +241,19 @@ class DaemonCore:
             "can_log_frames": captured if self.recorder.can_frames is None else self.recorder.can_frames,
             "log_counts": dict(self.recorder.counts),
             "log_view_errors": self.outputs.errors + self.recorder.view_errors,
+            "log_lost": self.recorder.failure,
             **(extra or {}),
         }
         summary["outcome"] = judge(summary, self.loop.stop, self.loop.started).as_dict()
-        run_folder.write_summary(self.run_dir, summary)
+        try:
+            run_folder.write_summary(self.run_dir, summary)
+        except OSError as exc:
+            LOG.error("%s could not be written: %s", self.run_dir / run_folder.SUMMARY_NAME, exc.strerror or exc)
         if self.recorder.wait_for_figures() is None and self.recorder.failed:  # no writer: draw them here
-            log_process.draw_figures(str(self.run_dir))
+            try:
+                log_process.draw_figures(str(self.run_dir))
+            except (OSError, ValueError) as exc:  # the disk that lost the log, or a log too short to draw
+                LOG.error("the run's figures could not be drawn: %s", getattr(exc, "strerror", None) or exc)
         return summary
 
 
