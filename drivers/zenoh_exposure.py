@@ -11,8 +11,10 @@ machine: an endpoint whose address is not certainly loopback (``0.0.0.0``, ``::`
 multicast address, a host name, an interface other than ``lo``, a serial line or any protocol not
 known to be local), multicast scouting, or gossip scouting that may autoconnect to what neighbours
 tell it. An exposed session must have zenoh's access control enabled with default deny, and a way
-to authenticate the other side: user/password (``transport/auth/usrpwd``) or mutual TLS. A grant
-by network interface alone is no authentication and is refused on an exposed session (``lo`` aside).
+to authenticate the other side: user/password (``transport/auth/usrpwd``, on every link) or mutual TLS
+with a root CA to check the other side's certificate against (on ``tls/`` and ``quic/`` links only: a
+``tcp/`` endpoint or scouting beside it would let anyone in unauthenticated). A grant by network
+interface alone is no authentication and is refused on an exposed session (``lo`` aside).
 
 Layering: this module imports nothing (neither zenoh nor the daemon). ``drivers/zenoh_settings.py``
 feeds it the effective config, and the application layer (``mamba_hil/commands``) turns a finding
@@ -34,6 +36,7 @@ _DEFAULT_GOSSIP = True
 _DEFAULT_GOSSIP_AUTOCONNECT = {"router": [], "peer": ["router", "peer"], "client": []}
 
 LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe")  # cannot leave the machine
+TLS_PROTOCOLS = ("tls", "quic")  # the links that transport/link/tls secures: mutual TLS authenticates these alone
 LOOPBACK_INTERFACES = frozenset({"lo"})
 
 # The sections only the typed lab fields may set: ``extra`` must not replace, switch off or
@@ -54,10 +57,12 @@ SECTIONS = ("mode", "listen", "connect", "scouting", "transport", "access_contro
 
 @dataclass(frozen=True)
 class Finding:
-    """One reason: ``path`` is the zenoh config path it is about, ``why`` says what to do."""
+    """One reason: ``path`` is the zenoh config path it is about, ``why`` says what to do; ``protocol``:
+    the endpoint's, for an exposure by an endpoint."""
 
     path: str
     why: str
+    protocol: str | None = None
 
 
 def path_segments(path: str) -> tuple[str, ...]:
@@ -162,7 +167,8 @@ def exposures(effective: Mapping[str, Any]) -> list[Finding]:
         for endpoint in _endpoints(effective.get(section), mode):
             why = endpoint_reach(endpoint)
             if why is not None:
-                found.append(Finding(f"{section}/endpoints", why))
+                protocol = endpoint.partition("/")[0] if isinstance(endpoint, str) else None
+                found.append(Finding(f"{section}/endpoints", why, protocol))
     scouting = effective.get("scouting")
     multicast = _get(scouting, "multicast", "enabled")
     if multicast is True or (multicast is None and _DEFAULT_MULTICAST):
@@ -176,26 +182,42 @@ def exposures(effective: Mapping[str, Any]) -> list[Finding]:
     return found
 
 
-def _authenticates(effective: Mapping[str, Any]) -> bool:
+def _password_auth(effective: Mapping[str, Any]) -> bool:
     usrpwd = _get(effective.get("transport"), "auth", "usrpwd")
-    if isinstance(usrpwd, Mapping) and (usrpwd.get("dictionary_file")
-                                        or (usrpwd.get("user") and usrpwd.get("password"))):
-        return True
+    return isinstance(usrpwd, Mapping) and bool(usrpwd.get("dictionary_file")
+                                                or (usrpwd.get("user") and usrpwd.get("password")))
+
+
+def _mutual_tls(effective: Mapping[str, Any]) -> bool:
+    """mTLS with a root CA: without one, nothing says whose certificates to trust."""
     tls = _get(effective.get("transport"), "link", "tls")
-    return isinstance(tls, Mapping) and tls.get("enable_mtls") is True and bool(tls.get("root_ca_certificate"))
+    if not isinstance(tls, Mapping) or tls.get("enable_mtls") is not True:
+        return False
+    root_ca = tls.get("root_ca_certificate")
+    return isinstance(root_ca, str) and bool(root_ca.strip())
+
+
+def _unauthenticated(effective: Mapping[str, Any], exposure: Finding) -> str | None:
+    """Why whoever comes in through ``exposure`` is not authenticated (None: they are)."""
+    if _password_auth(effective):
+        return None
+    if not _mutual_tls(effective):
+        return "configure authentication: auth (user/password) or tls with enable_mtls and a root_ca_certificate"
+    if exposure.protocol not in TLS_PROTOCOLS:
+        return ("mutual TLS authenticates tls/ and quic/ links only: use those endpoints (and no scouting), "
+                "or auth (user/password)")
+    return None
 
 
 def protection_gaps(effective: Mapping[str, Any]) -> list[Finding]:
-    """What an exposed session lacks: ACL with default deny, authentication, no interface-only grant."""
+    """What an exposed session lacks besides authentication (:func:`refusal` judges that per exposure): ACL with
+    default deny, no interface-only grant."""
     acl = effective.get("access_control")
     gaps = []
     if not isinstance(acl, Mapping) or acl.get("enabled") is not True:
         gaps.append(Finding("access_control/enabled", "enable zenoh access_control"))
     elif acl.get("default_permission") != "deny":
         gaps.append(Finding("access_control/default_permission", "access control must deny by default"))
-    if not _authenticates(effective):
-        gaps.append(Finding("transport/auth",
-                            "configure authentication: auth (user/password) or tls with enable_mtls"))
     for subject in (acl.get("subjects") or []) if isinstance(acl, Mapping) else []:
         if not isinstance(subject, Mapping):
             continue
@@ -208,11 +230,12 @@ def protection_gaps(effective: Mapping[str, Any]) -> list[Finding]:
 
 
 def refusal(effective: Mapping[str, Any]) -> Finding | None:
-    """Why this effective config must not be opened, or None: the first exposure, if unprotected."""
+    """Why this effective config must not be opened, or None: the first exposure, if unprotected (no access
+    control, or nobody authenticated on the way it opens)."""
     exposed = exposures(effective)
-    if not exposed:
-        return None
     gaps = protection_gaps(effective)
-    if not gaps:
-        return None
-    return Finding(exposed[0].path, f"{exposed[0].why}: {gaps[0].why} (docs/zenoh.md)")
+    for exposure in exposed:
+        why = gaps[0].why if gaps else _unauthenticated(effective, exposure)
+        if why is not None:
+            return Finding(exposure.path, f"{exposure.why}: {why} (docs/zenoh.md)")
+    return None

@@ -148,6 +148,24 @@ def _read_password(path: str) -> str:
         raise ZenohSettingsError("auth.password_file", f"cannot read the password from {path}: {exc}") from None
 
 
+PEM_CERTIFICATE = b"-----BEGIN CERTIFICATE-----"
+ROOT_CA_MAX_BYTES = 1 << 20  # a bundle of a few hundred certificates; nothing larger is read
+
+
+def _check_root_ca(path: str) -> None:
+    """The root CA that TLS checks the other side against is a file holding a PEM certificate: one that is
+    missing or holds none is no root CA (mutual TLS would then authenticate nobody; zenoh finds out only
+    when it opens the link)."""
+    try:
+        with open(Path(path).expanduser(), "rb") as f:
+            head = f.read(ROOT_CA_MAX_BYTES)
+    except OSError as exc:
+        raise ZenohSettingsError("tls.root_ca_certificate",
+                                 f"cannot read the root CA certificate {path}: {exc.strerror or exc}") from None
+    if PEM_CERTIFICATE not in head:
+        raise ZenohSettingsError("tls.root_ca_certificate", f"{path} holds no PEM certificate ({PEM_CERTIFICATE.decode()})")
+
+
 def typed_entries(spec: SessionSpec) -> dict[str, object]:
     """zenoh config paths and their values from the spec's typed fields (no ``extra``)."""
     entries: dict[str, object] = {
@@ -165,6 +183,8 @@ def typed_entries(spec: SessionSpec) -> dict[str, object]:
     if usrpwd:
         entries["transport/auth/usrpwd"] = usrpwd
     if spec.tls:
+        if spec.tls.get("root_ca_certificate") is not None:
+            _check_root_ca(spec.tls["root_ca_certificate"])
         entries["transport/link/tls"] = dict(spec.tls)
     if spec.access_control:
         entries["access_control"] = access_control_section(spec)

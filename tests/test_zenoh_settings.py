@@ -49,6 +49,14 @@ def users(tmp_path_factory) -> str:
     return str(path)
 
 
+@pytest.fixture(scope="module")
+def root_ca(tmp_path_factory) -> str:
+    """A file in the form of a PEM root CA (the load-time check reads the form; zenoh reads the certificate)."""
+    path = tmp_path_factory.mktemp("pki") / "ca.pem"
+    path.write_text("-----BEGIN CERTIFICATE-----\nMIIBszCCAVmgAwIBAgIU\n-----END CERTIFICATE-----\n")
+    return str(path)
+
+
 def protected(users: str, **fields) -> dict:
     """``fields`` with access control and authentication on."""
     return {"access_control": {"enabled": True, "commanders": {"usernames": ["operator"]}},
@@ -99,10 +107,40 @@ def test_what_reaches_beyond_loopback_is_refused_without_access_control_and_auth
     check(**protected(users, **fields))
 
 
-def test_mutual_tls_is_authentication_too():
-    check(listen=["tls/0.0.0.0:7447"], access_control={"enabled": True},
-          tls={"root_ca_certificate": "/pki/ca.pem", "enable_mtls": True,
+def test_mutual_tls_is_authentication_too(root_ca):
+    check(listen=["tls/0.0.0.0:7447", "quic/0.0.0.0:7448"], access_control={"enabled": True},
+          tls={"root_ca_certificate": root_ca, "enable_mtls": True,
                "listen_certificate": "/pki/d.pem", "listen_private_key": "/pki/d.key"})
+
+
+@pytest.mark.parametrize("root_ca_file", [None, "missing", "no certificate"])
+def test_mutual_tls_without_a_root_ca_is_no_authentication(tmp_path, root_ca_file):
+    """Nothing to check a certificate against: refused at load, naming the field (a missing or certificate-less
+    root CA file passed before: zenoh found out only when it opened the link)."""
+    tls = {"enable_mtls": True, "listen_certificate": "/pki/d.pem", "listen_private_key": "/pki/d.key"}
+    if root_ca_file is not None:
+        tls["root_ca_certificate"] = str(tmp_path / "ca.pem")
+    if root_ca_file == "no certificate":
+        (tmp_path / "ca.pem").write_text("-----BEGIN PRIVATE KEY-----\n")
+    with pytest.raises(ConfigError) as refused:
+        check(listen=["tls/0.0.0.0:7447"], access_control={"enabled": True}, tls=tls)
+    if root_ca_file is None:
+        assert refused.value.field == "zenoh.listen" and "root_ca_certificate" in str(refused.value)
+    else:
+        assert refused.value.field == "zenoh.tls.root_ca_certificate"
+    assert "\n" not in str(refused.value)
+
+
+@pytest.mark.parametrize("exposure", [{"listen": ["tcp/0.0.0.0:7447"]}, {"listen": ["tls/0.0.0.0:7447", "ws/0.0.0.0:8000"]},
+                                      {"connect": ["udp/192.168.0.20:7447"]}, {"multicast_scouting": True}])
+def test_mutual_tls_authenticates_only_the_links_tls_secures(root_ca, users, exposure):
+    """transport/link/tls secures tls/ and quic/ links: a tcp/, udp/ or ws/ endpoint or scouting beside
+    mutual TLS lets anyone in unauthenticated (accepted before); user/password covers every link."""
+    mtls = {"root_ca_certificate": root_ca, "enable_mtls": True}
+    with pytest.raises(ConfigError, match="mutual TLS authenticates tls/ and quic/ links only") as refused:
+        check(access_control={"enabled": True}, tls=mtls, **exposure)
+    assert refused.value.field == f"zenoh.{next(iter(exposure))}"
+    check(**protected(users, tls=mtls, **exposure))
 
 
 def test_a_grant_by_network_interface_alone_is_refused_on_an_exposed_session(users):
@@ -326,11 +364,11 @@ def test_missing_password_file_is_a_config_error(tmp_path):
     assert refused.value.field == "zenoh.auth.password_file"
 
 
-def test_tls_fields_map_onto_zenoh_tls_section_and_extra_sets_other_keys():
-    s = session_spec(spec(tls={"root_ca_certificate": "/pki/ca.pem", "enable_mtls": True},
+def test_tls_fields_map_onto_zenoh_tls_section_and_extra_sets_other_keys(root_ca):
+    s = session_spec(spec(tls={"root_ca_certificate": root_ca, "enable_mtls": True},
                           extra={"transport/link/tx/lease": 5000}))
     config = build_config(s)
-    assert '"root_ca_certificate":"/pki/ca.pem"' in config.get_json("transport/link/tls")
+    assert f'"root_ca_certificate":"{root_ca}"' in config.get_json("transport/link/tls")
     assert '"enable_mtls":true' in config.get_json("transport/link/tls")
     assert config.get_json("transport/link/tx/lease") == "5000"
 
@@ -376,13 +414,13 @@ def test_a_default_session_binds_nothing_but_loopback():
         assert _address(address).is_loopback, (proto, _address(address))
 
 
-def test_the_lab_snippets_in_docs_zenoh_md_are_valid_lab_files(tmp_path):
+def test_the_lab_snippets_in_docs_zenoh_md_are_valid_lab_files(tmp_path, root_ca):
     text = (CONFIG_DIR.parent / "docs" / "zenoh.md").read_text()
     snippets = [block.split("```", 1)[0] for block in text.split("```yaml\n")[1:]]
     assert len(snippets) >= 2
     for k, snippet in enumerate(snippets):
         path = tmp_path / f"snippet{k}.yaml"
-        path.write_text(snippet)
+        path.write_text(snippet.replace("/etc/mamba/pki/ca.pem", root_ca))  # the root CA is read at load
         check_lab(load_lab(path), path)
 
 
