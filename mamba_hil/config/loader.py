@@ -13,7 +13,7 @@ from mamba_hil.config import yaml_reader
 from mamba_hil.config.errors import ConfigError
 from mamba_hil.config.lab import LabConfig
 from mamba_hil.config.robot import RobotConfig
-from mamba_hil.config.scenario import ScenarioConfig
+from mamba_hil.config.scenario import ScenarioConfig, unsafe_end
 
 Model = TypeVar("Model", bound=BaseModel)
 
@@ -153,6 +153,10 @@ def resolve_obstacles(scenario: ScenarioConfig, robot: RobotConfig, path: Path) 
         if r_m <= r_s:
             raise ConfigError(path, f"obstacles[{k}].r_m", f"must be greater than r_s = {r_s:.3f} m")
         out.append(Obstacle(spec.name or f"obstacle{k}", spec.center, r_s, r_m))
+    resolved = {id(spec): ob.r_s for spec, ob in zip(scenario.obstacles, out)}
+    unsafe = unsafe_end(scenario, lambda spec: resolved[id(spec)])  # r_s = r_o + N*l/2 now known
+    if unsafe is not None:
+        raise ConfigError(path, _field_path(unsafe[0]), unsafe[1])
     return tuple(out)
 
 

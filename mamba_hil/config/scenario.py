@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import ipaddress
 import math
+from collections.abc import Callable
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, create_model, model_validator
+from pydantic import AfterValidator, Field, ValidationError, create_model, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from mamba_hil.config.base import (
     MAX_ITEMS,
@@ -282,3 +284,31 @@ class ScenarioConfig(StrictModel):
             raise ValueError(f"sim.step_s = {self.sim.step_s:g} s must divide the control period "
                              f"1/control.rate_hz = {1.0 / self.control.rate_hz:g} s into whole plant steps")
         return self
+
+    @model_validator(mode="after")
+    def _ends_outside_the_obstacles(self) -> "ScenarioConfig":
+        # r_s as given, or at least r_o (the loader checks r_o + N*l/2 once it knows the robot)
+        unsafe = unsafe_end(self, lambda ob: ob.r_s if ob.r_s is not None else ob.r_o)
+        if unsafe is not None:
+            loc, message = unsafe
+            raise ValidationError.from_exception_data(type(self).__name__, [InitErrorDetails(
+                type=PydanticCustomError("unsafe_end", message), loc=loc, input=None)])
+        return self
+
+
+def unsafe_end(scenario: ScenarioConfig, r_s: Callable[[ObstacleSpec], float]) -> tuple[tuple, str] | None:
+    """The first end of the run (its start position, its path's end) inside an obstacle's safe radius
+    ``r_s(obstacle)``, as (the field's location, a message naming the obstacle): such a run cannot be run
+    safely (the guidance keeps the CM out of r_s, it never gets it out). None if there is none."""
+    last = len(scenario.path.waypoints) - 1
+    ends = ((("start", "position"), "the start", scenario.start.position),
+            (("path", "waypoints", last), "the path's end", scenario.path.waypoints[last]))
+    for loc, what, (x, y) in ends:
+        for k, ob in enumerate(scenario.obstacles):
+            radius, (cx, cy) = r_s(ob), ob.center
+            distance = math.hypot(x - cx, y - cy)
+            if distance < radius:
+                name = ob.name or f"obstacle{k}"
+                return loc, (f"{what} ({x:g}, {y:g}) lies inside obstacle {name!r} (obstacles[{k}]: r_s = {radius:g} m "
+                             f"around ({cx:g}, {cy:g}), {distance:.3g} m from its centre): the scenario cannot be run safely")
+    return None
