@@ -1,5 +1,6 @@
-"""A scenario whose start or path end lies inside an obstacle's safe radius r_s cannot be run safely: it is
-refused at load, in one line naming the field and the obstacle (r_s given, or r_o + N*l/2 from the robot)."""
+"""Scenarios that cannot be run are refused at load, in one line naming the field: a start or path end inside
+an obstacle's safe radius r_s (r_s given, or r_o + N*l/2 from the robot), naming the obstacle; a run of more
+control ticks than its log and timing are sized for."""
 
 from __future__ import annotations
 
@@ -68,3 +69,19 @@ def test_refused_exactly_when_inside(tmp_path_factory, angle, share, r_s, where)
             load_mission(path)
     else:
         load_mission(path)
+
+
+@pytest.mark.parametrize("duration_s, refused", [(10_000.0, False), (10_000.01, True)])
+def test_at_most_a_million_control_ticks_per_run(tmp_path, duration_s, refused):
+    """duration_s * control.rate_hz <= 1e6 (4 h at 50 Hz fits): exactly at the bound at 100 Hz, and just above it.
+    The old test's 2.88e6 ticks let a bound raised to 2e6, or a '>=' for '>', pass."""
+    path = scenario(tmp_path, [])
+    data = yaml.safe_load(path.read_text())
+    data.update(duration_s=duration_s, control={"rate_hz": 100.0}, sim={"step_s": 0.01})
+    path.write_text(yaml.safe_dump(data))
+    if refused:
+        with pytest.raises(ConfigError, match=r"1e\+06 control ticks: at most 1e\+06 per run") as error:
+            load_mission(path)
+        assert error.value.field == "" and "\n" not in str(error.value)
+    else:
+        assert load_mission(path).scenario.duration_s * 100.0 == 1_000_000
