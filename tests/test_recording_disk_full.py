@@ -24,6 +24,7 @@ from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.control_logic import ControlLoop, ModuleHealth
 from mamba_vocabulary import ExitCode, FaultKind, State, StopReason
 from mamba_vocabulary.samples import PoseSample
+from run_support import free_port, private_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 TMPFS_BYTES = 1 << 20  # a 20 s hil_short run writes ~3.4 MB: the disk fills after a few seconds of it
@@ -51,22 +52,20 @@ def in_a_small_tmpfs(folder: Path, *command: str) -> subprocess.CompletedProcess
                            str(folder), *command], capture_output=True, text=True, timeout=300, cwd=ROOT)
 
 
-def short_scenario(tmp_path: Path, control: str = "") -> Path:
-    text = (CONFIG_DIR / "scenarios" / "hil_short.yaml").read_text()
-    text = text.replace("duration_s: 60", "duration_s: 20").replace("../robot/", f"{CONFIG_DIR}/robot/")
-    path = tmp_path / "short.yaml"
-    path.write_text(text + control)
-    return path
-
-
-@pytest.mark.parametrize("cores", ["writer process", "one core"])
-def test_a_runs_directory_that_fills_mid_run_stops_the_run_with_its_summary(tmp_path, cores):
-    """``demo`` into a 1 MiB tmpfs: the log writer meets ENOSPC a few seconds in. Before, the writer died with
-    a chained traceback, the run went on unrecorded, ``write_summary`` raised, and no summary.json was left."""
+@pytest.mark.parametrize("how", ["demo", "demo on one core", "run --with-sim"])
+def test_a_runs_directory_that_fills_mid_run_stops_the_run_with_its_summary(tmp_path, how):
+    """``demo`` (lockstep) or ``run --with-sim`` (the daemon in real time) into a 1 MiB tmpfs: the log writer
+    meets ENOSPC a few seconds in. Before, the writer died with a chained traceback, the run went on
+    unrecorded, ``write_summary`` raised, and no summary.json was left."""
     disk = tmp_path / "disk"
-    command = [sys.executable, "-m", "mamba_hil.cli", "demo", "--scenario", str(short_scenario(tmp_path)),
-               "--out", str(disk / "runs"), "--quiet"]
-    if cores == "one core":  # the log written in the run's process (log_writer.own_process_by_default)
+    scenario = private_scenario(tmp_path, CONFIG_DIR / "scenarios" / "hil_short.yaml", duration_s=20.0)
+    if how == "run --with-sim":
+        command = [sys.executable, "-m", "mamba_hil.cli", "run", "--with-sim", "--config", str(scenario),
+                   "--runs-dir", str(disk / "runs"), "--qtm-port", str(free_port())]
+    else:
+        command = [sys.executable, "-m", "mamba_hil.cli", "demo", "--scenario", str(scenario),
+                   "--out", str(disk / "runs"), "--quiet"]
+    if how == "demo on one core":  # the log written in the run's process (log_writer.own_process_by_default)
         command = ["taskset", "-c", "0", *command]
     proc = in_a_small_tmpfs(disk, "sh", "-c", '"$@"; echo "@@ $?"; cat "$0"/runs/*/summary.json; echo @@; ls -a "$0"/runs/*/',
                             str(disk), *command)
