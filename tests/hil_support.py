@@ -16,6 +16,7 @@ from pathlib import Path
 import yaml
 
 from mamba_hil.config import CONFIG_DIR
+from run_support import private_scenario
 
 ROBOT_FILE = CONFIG_DIR / "robot" / "mamba.yaml"
 
@@ -56,8 +57,9 @@ def robot_file(tmp_path: Path) -> Path:
 
 
 def scenario_file(tmp_path: Path, scenario: Path) -> Path:
-    """``scenario`` with the robot of :func:`robot_file` and the loop rate and timeouts scaled to match."""
-    data = yaml.safe_load(scenario.read_text())
+    """``scenario`` with the robot of :func:`robot_file` and the loop rate and timeouts scaled to match, on a
+    lab of free ports and without the QTM emulator's discovery (``run_support.private_scenario``)."""
+    data = yaml.safe_load(private_scenario(tmp_path, scenario, name=f"private-{scenario.name}").read_text())
     data["robot"] = str(robot_file(tmp_path))
     if RATE_SCALE != 1.0:
         control = data.setdefault("control", {})

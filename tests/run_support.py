@@ -10,14 +10,19 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from mamba_hil import runlog
+from mamba_hil.config import CONFIG_DIR
 
 STARTUP_TIMEOUT_S = 120.0
-# The daemon and the simulator listen on fixed ports unless a test moves them (zenoh on
-# tcp/127.0.0.1:7447, so that ctl finds the daemon; the QTM emulator on 22223, its discovery on UDP
-# 22226): the test files that start them share one pytest-xdist worker (pyproject.toml: --dist
-# loadgroup), so that no two of their tests run at once.
+# The daemon and the simulator listen on fixed ports by default (zenoh on tcp/127.0.0.1:7447, so that ctl
+# finds the daemon; the QTM emulator on 22223, its discovery on UDP 22226), which a lab PC's zenohd or
+# another mamba-hil may hold. Tests never use them: their processes get a lab on free ports and a scenario
+# without discovery (:func:`private_lab`, :func:`private_scenario`), or a network namespace of their own
+# where a test is about the documented port itself (:func:`in_own_netns`). DAEMON_PROCESSES (one
+# pytest-xdist worker, in turn: pyproject.toml's --dist loadgroup) is left for tests that must share
+# something else.
 DAEMON_PROCESSES = pytest.mark.xdist_group("daemon-processes")
 # The lab scenarios that conftest.py's session fixture ``lab_runs`` runs once; the tests that read those runs
 # share one worker, so that it is run once, not once per worker.
@@ -57,6 +62,59 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _merge(into: dict, changes: dict) -> dict:
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
+    return into
+
+
+def private_lab(folder: Path, name: str = "lab.yaml", **sections) -> Path:
+    """``folder/name``: the default lab (everything on loopback) on ports free at this moment, for zenoh and
+    the QTM server, with ``sections`` merged in (``zenoh={"key_prefix": ...}``)."""
+    data = _merge({"zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]}, "qtm": {"port": free_port()}}, sections)
+    path = Path(folder) / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def zenoh_endpoint(lab: Path) -> str:
+    """The zenoh endpoint a lab file's daemon listens on (where a client connects)."""
+    return yaml.safe_load(Path(lab).read_text())["zenoh"]["listen"][0]
+
+
+def private_scenario(folder: Path, base: Path = CONFIG_DIR / "scenarios" / "fig7.yaml", lab: Path | None = None,
+                     name: str | None = None, **changes) -> Path:
+    """``base`` written into ``folder`` (its robot by absolute path) on ``lab`` (default: a new
+    :func:`private_lab`) and without the QTM emulator's discovery, with ``changes`` merged in
+    (``duration_s=8.0``, ``control={...}``): the processes of a test meet nobody else's on a fixed port."""
+    data = yaml.safe_load(Path(base).read_text())
+    data["robot"] = str((Path(base).parent / data["robot"]).resolve())
+    data["lab"] = str(lab if lab is not None else private_lab(folder))
+    _merge(data, {"sim": {"mocap": {"server": {"discovery_port": None}}}})
+    _merge(data, changes)
+    path = Path(folder) / (name or Path(base).name)
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def cli_in_own_netns(*args: str, **kwargs) -> subprocess.Popen:
+    """:func:`cli` in a network namespace of its own with loopback up (``unshare -n``, which then is the
+    process): a test of a documented fixed port meets nobody else on it. Skips where that is not permitted."""
+    import shutil
+
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.skip("needs unshare (util-linux) and ip (iproute2) for a network namespace of its own")
+    probe = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"a network namespace of its own is not permitted here: {probe.stderr.strip()}")
+    options = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True, **kwargs}
+    return subprocess.Popen(["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh",
+                             sys.executable, "-m", "mamba_hil.cli", *args], **options)
 
 
 def logged_states(run_dir: Path) -> list[str]:

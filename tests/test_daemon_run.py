@@ -21,20 +21,15 @@ from mamba_hil import runlog
 from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.log_writer import own_process_by_default
 from mamba_vocabulary import ExitCode
-from run_support import DAEMON_PROCESSES, ctl, free_port, rearm_then_exit, wait_for_state, wait_until_complete
-
-pytestmark = DAEMON_PROCESSES
+from run_support import ctl, free_port, private_scenario, rearm_then_exit, wait_for_state, wait_until_complete
 
 
 @pytest.fixture
 def short_scenario(tmp_path):
-    data = yaml.safe_load((CONFIG_DIR / "scenarios" / "fig7.yaml").read_text())
-    data["robot"] = str(CONFIG_DIR / "robot" / "mamba.yaml")
-    data["duration_s"] = 60.0
-    data["control"] = {"stop_ramp_s": 2.0, "start_ramp_s": 1.0}
-    f = tmp_path / "short.yaml"
-    f.write_text(yaml.safe_dump(data))
-    return f
+    """fig7 for 60 s on a lab of free ports, without the emulator's discovery (tests that give ``--lab``
+    choose their own free ports)."""
+    return private_scenario(tmp_path, duration_s=60.0, control={"stop_ramp_s": 2.0, "start_ramp_s": 1.0},
+                            name="short.yaml")
 
 
 @pytest.fixture(autouse=True)

@@ -14,7 +14,7 @@ import time
 
 import pytest
 from foxglove_ws_client import Stream, collect, connect_when_up
-from run_support import DAEMON_PROCESSES, cli, free_port
+from run_support import DAEMON_PROCESSES, cli, free_port, private_scenario
 from scenario_support import short_scenario
 
 from mamba_hil import live_view, log_pipe
@@ -97,7 +97,7 @@ def test_run_with_sim_streams_every_channel_to_a_protocol_level_client(tmp_path)
     port = free_port()
     runs = tmp_path / "runs"
     started = time.time_ns()
-    proc = cli("run", "--with-sim", "--config", str(CONFIG_DIR / "scenarios" / "fig7.yaml"), "--runs-dir", str(runs),
+    proc = cli("run", "--with-sim", "--config", str(private_scenario(tmp_path)), "--runs-dir", str(runs),
                "--qtm-port", str(free_port()), "--foxglove", str(port))
     stream, err = watch(proc, port, stop_when_complete=True)
     # stopped in order by the signal; on a loaded machine the real-time run may stop on a fault first
@@ -131,7 +131,7 @@ def test_sim_streams_the_truth_and_the_mocap_bridge_the_poses(tmp_path):
     lab = tmp_path / "lab.yaml"
     lab.write_text((CONFIG_DIR / "lab" / "loopback.yaml").read_text()
                    .replace("port: 22223", f"port: {qtm_port}").replace("127.0.0.1:7447", "127.0.0.1:0"))
-    sim = cli("sim", "--config", str(CONFIG_DIR / "scenarios" / "fig7.yaml"), "--can-interface", "virtual",
+    sim = cli("sim", "--config", str(private_scenario(tmp_path, lab=lab)), "--can-interface", "virtual",
               "--qtm-port", str(qtm_port), "--duration-s", "120", "--foxglove", str(sim_view))
     bridge = None
     from_sim, from_bridge = Stream(), Stream()

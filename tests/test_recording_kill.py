@@ -13,18 +13,15 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, load_mission
+from mamba_hil.config import load_mission
 from mamba_hil.log_writer import WRITER_MODULE, own_process_by_default
-from run_support import DAEMON_PROCESSES, cli, free_port, wait_for_state, wait_until_complete
-
-pytestmark = DAEMON_PROCESSES
+from run_support import cli, free_port, private_scenario, wait_for_state, wait_until_complete
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -93,12 +90,7 @@ def log_writer_pid(daemon_pid: int) -> int:
 
 @pytest.fixture
 def short_scenario(tmp_path):
-    data = yaml.safe_load((CONFIG_DIR / "scenarios" / "fig7.yaml").read_text())
-    data["robot"] = str(CONFIG_DIR / "robot" / "mamba.yaml")
-    data["duration_s"] = 60.0
-    f = tmp_path / "short.yaml"
-    f.write_text(yaml.safe_dump(data))
-    return f
+    return private_scenario(tmp_path, duration_s=60.0, name="short.yaml")  # free ports, no discovery
 
 
 @pytest.mark.skipif(not Path("/proc/thread-self/schedstat").exists(),

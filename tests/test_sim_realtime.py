@@ -9,16 +9,14 @@ import uuid
 import can
 
 from mamba_hil.config import CONFIG_DIR, load_mission
-from run_support import DAEMON_PROCESSES
+from run_support import private_scenario
 from sim_plant.realtime import run_sim
 
-pytestmark = DAEMON_PROCESSES  # the sim's QTM discovery binds the fixed UDP port 22226
 
-
-def test_an_embedded_sim_leaves_the_signals_to_its_host():
+def test_an_embedded_sim_leaves_the_signals_to_its_host(tmp_path):
     """SIGTERM belongs to the daemon beside the sim, even when the sim comes up after the daemon's handler
     (a slow first plant build): the sim keeps running, and the host's handler survives the sim's end."""
-    mission = load_mission(CONFIG_DIR / "scenarios" / "hil_short.yaml")
+    mission = load_mission(private_scenario(tmp_path, CONFIG_DIR / "scenarios" / "hil_short.yaml"))  # no discovery
     qtm = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})
     mission = dataclasses.replace(mission, lab=mission.lab.model_copy(update={"qtm": qtm}))
 

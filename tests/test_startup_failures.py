@@ -16,15 +16,16 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
-from mamba_hil.config import CONFIG_DIR
 from mamba_vocabulary import ExitCode
-from run_support import DAEMON_PROCESSES, cli, free_port, wait_for_state
+from run_support import cli, free_port, private_scenario, wait_for_state
 
-pytestmark = DAEMON_PROCESSES
 
-SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"
+@pytest.fixture
+def scenario(tmp_path_factory) -> Path:
+    """fig7 on a lab of free ports, without the emulator's discovery, outside the test's tmp_path (which
+    must stay empty where nothing may start)."""
+    return private_scenario(tmp_path_factory.mktemp("config"))
 
 
 def _refused(*args: str) -> str:
@@ -37,8 +38,8 @@ def _refused(*args: str) -> str:
 
 
 @pytest.mark.parametrize("command", ["run", "sim"])
-def test_a_missing_can_interface_is_named_with_what_to_do(command, tmp_path):
-    line = _refused(command, "--config", str(SCENARIO), "--can-channel", "mamba-none0", "--qtm-port",
+def test_a_missing_can_interface_is_named_with_what_to_do(command, tmp_path, scenario):
+    line = _refused(command, "--config", str(scenario), "--can-channel", "mamba-none0", "--qtm-port",
                     str(free_port()), *(["--runs-dir", str(tmp_path)] if command == "run" else []))
     assert line.startswith(f"mamba-hil {command}: CAN interface mamba-none0 (socketcan) cannot be opened")
     assert "ip link add dev mamba-none0 type vcan" in line and "--can-channel" in line
@@ -46,16 +47,16 @@ def test_a_missing_can_interface_is_named_with_what_to_do(command, tmp_path):
 
 
 @pytest.mark.vcan
-def test_a_missing_can_interface_is_named_where_socketcan_exists(tmp_path):
-    line = _refused("run", "--config", str(SCENARIO), "--can-channel", "mamba-none0", "--qtm-port",
+def test_a_missing_can_interface_is_named_where_socketcan_exists(tmp_path, scenario):
+    line = _refused("run", "--config", str(scenario), "--can-channel", "mamba-none0", "--qtm-port",
                     str(free_port()), "--runs-dir", str(tmp_path))
     assert line.startswith("mamba-hil run: CAN interface mamba-none0 (socketcan) cannot be opened (No such device)")
     assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("command", ["run", "sim"])
-def test_an_unresolvable_qtm_host_is_named(command, tmp_path):
-    line = _refused(command, "--config", str(SCENARIO), "--qtm-host", "qtm.invalid",
+def test_an_unresolvable_qtm_host_is_named(command, tmp_path, scenario):
+    line = _refused(command, "--config", str(scenario), "--qtm-host", "qtm.invalid",
                     *(["--with-sim", "--runs-dir", str(tmp_path)] if command == "run" else []))
     assert "'qtm.invalid' cannot be resolved" in line and "--qtm-host" in line
     assert not any(tmp_path.iterdir())
@@ -69,9 +70,9 @@ def taken_port():
         yield s.getsockname()[1]
 
 
-def test_run_with_sim_fails_at_once_when_its_emulator_cannot_bind(taken_port, tmp_path):
+def test_run_with_sim_fails_at_once_when_its_emulator_cannot_bind(taken_port, tmp_path, scenario):
     start = time.monotonic()
-    line = _refused("run", "--config", str(SCENARIO), "--with-sim", "--qtm-port", str(taken_port),
+    line = _refused("run", "--config", str(scenario), "--with-sim", "--qtm-port", str(taken_port),
                     "--runs-dir", str(tmp_path))
     assert f"QTM emulator cannot listen on 127.0.0.1:{taken_port}: the port is in use" in line
     assert "--qtm-port" in line
@@ -79,8 +80,8 @@ def test_run_with_sim_fails_at_once_when_its_emulator_cannot_bind(taken_port, tm
     assert time.monotonic() - start < 60
 
 
-def test_sim_fails_when_its_qtm_port_is_taken(taken_port):
-    line = _refused("sim", "--config", str(SCENARIO), "--can-interface", "virtual", "--qtm-port", str(taken_port))
+def test_sim_fails_when_its_qtm_port_is_taken(taken_port, scenario):
+    line = _refused("sim", "--config", str(scenario), "--can-interface", "virtual", "--qtm-port", str(taken_port))
     assert f"the QTM emulator cannot listen on 127.0.0.1:{taken_port}: the port is in use" in line
 
 
@@ -91,8 +92,8 @@ def not_a_folder(tmp_path) -> Path:
     return blocker / "runs"
 
 
-def test_an_unwritable_runs_dir_is_named(not_a_folder):
-    line = _refused("run", "--config", str(SCENARIO), "--with-sim", "--runs-dir", str(not_a_folder))
+def test_an_unwritable_runs_dir_is_named(not_a_folder, scenario):
+    line = _refused("run", "--config", str(scenario), "--with-sim", "--runs-dir", str(not_a_folder))
     assert f"cannot write run folders to {not_a_folder}" in line and "--runs-dir" in line
 
 
@@ -110,12 +111,7 @@ def test_an_unwritable_plot_out_is_named(not_a_folder, tmp_path):
 
 @pytest.fixture
 def short_scenario(tmp_path) -> Path:
-    data = yaml.safe_load(SCENARIO.read_text())
-    data["robot"] = str(CONFIG_DIR / "robot" / "mamba.yaml")
-    data["control"] = {"stop_ramp_s": 1.0, "start_ramp_s": 1.0}
-    path = tmp_path / "short.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
+    return private_scenario(tmp_path, control={"stop_ramp_s": 1.0, "start_ramp_s": 1.0}, name="short.yaml")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGTERM], ids=lambda s: s.name)
@@ -135,9 +131,9 @@ def test_a_stop_signal_stops_run_in_order_with_its_summary(short_scenario, tmp_p
     assert f"final state: stopped (stop by {sig.name})" in out
 
 
-def test_sighup_stops_sim_in_order(tmp_path):
+def test_sighup_stops_sim_in_order(tmp_path, scenario):
     port = free_port()
-    proc = cli("sim", "--config", str(SCENARIO), "--can-interface", "virtual", "--qtm-port", str(port))
+    proc = cli("sim", "--config", str(scenario), "--can-interface", "virtual", "--qtm-port", str(port))
     try:
         deadline = time.monotonic() + 60
         while socket.socket().connect_ex(("127.0.0.1", port)) != 0:

@@ -23,15 +23,13 @@ from drivers.zenoh_link import Command, ZenohLink
 from drivers.zenoh_settings import SessionSpec
 from mamba_vocabulary.samples import PoseSample
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR
 from mamba_vocabulary import ExitCode
-from run_support import DAEMON_PROCESSES, cli, stop, wait_for_state
+from run_support import DAEMON_PROCESSES, cli, private_scenario, stop, wait_for_state
 from test_zenoh_support import REPO, WAIT_S, Inbox, endpoint, free_port, pose_fields, wait_for
 
-pytestmark = DAEMON_PROCESSES
+pytestmark = DAEMON_PROCESSES  # the second network namespace's fixed addresses (HOST_IP, REMOTE_IP): one at a time
 
 SUPPORT = Path(__file__).with_name("test_zenoh_support.py")
-SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"
 
 
 def _pose_from_echo(data: dict) -> PoseSample:
@@ -133,7 +131,9 @@ def _attack(netns: str, endpoint: str, *credentials: str) -> dict:
 
 
 def _daemon(lab: Path, runs: Path) -> subprocess.Popen:
-    return cli("run", "--config", str(SCENARIO), "--lab", str(lab), "--with-sim", "--wait-for-start",
+    """``run --with-sim`` of fig7 on ``lab``, its emulator without discovery (its fixed UDP port may be taken)."""
+    scenario = private_scenario(lab.parent, lab=lab, name=f"{lab.stem}-fig7.yaml")
+    return cli("run", "--config", str(scenario), "--with-sim", "--wait-for-start",
                "--runs-dir", str(runs), "--qtm-port", str(free_port()))
 
 

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from run_support import DAEMON_PROCESSES
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -399,7 +398,6 @@ def _address(hex_address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
     return ipaddress.ip_address(words)
 
 
-@DAEMON_PROCESSES  # the default endpoint is the daemon tests' fixed 7447: on their worker, one at a time
 @pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc")
 def test_a_default_session_binds_nothing_but_loopback():
     before = _own_inet_sockets()

@@ -1,5 +1,6 @@
 """The daemon on zenoh, seen from a second process: telemetry at ~10 Hz on the documented keys, the
-status and summary queryables, the liveliness token, the fixed port of a scenario file alone (7447)."""
+status and summary queryables, the liveliness token; the fixed port of a scenario file alone (7447), in a
+network namespace of the test's own (a lab PC's zenohd may hold 7447)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import threading
 import time
 
 import pytest
-from run_support import DAEMON_PROCESSES, cli, free_port
+import yaml
+from run_support import cli, cli_in_own_netns, free_port, private_scenario, wait_for_state, zenoh_endpoint
 from scenario_support import short_scenario
 
 from drivers.zenoh_link import ZenohLink
@@ -17,13 +19,13 @@ from drivers.zenoh_settings import SessionSpec
 from mamba_hil.telemetry import TOPICS
 from mamba_vocabulary import ExitCode
 
-pytestmark = DAEMON_PROCESSES
-
 
 @pytest.mark.timeout(300)
 def test_a_second_process_sees_telemetry_status_summary_and_the_daemon_alive(tmp_path):
     # 8 s: the client's subscription may take seconds on a loaded machine, and mode telemetry comes only while running
-    proc = cli("run", "--with-sim", "--persist", "--config", str(short_scenario(tmp_path, 8.0)),
+    scenario = short_scenario(tmp_path, 8.0)
+    endpoint = zenoh_endpoint(yaml.safe_load(scenario.read_text())["lab"])
+    proc = cli("run", "--with-sim", "--persist", "--config", str(scenario),
                "--runs-dir", str(tmp_path / "runs"), "--qtm-port", str(free_port()))
     received: dict[str, list[tuple[float, dict]]] = collections.defaultdict(list)
     lock = threading.Lock()
@@ -33,7 +35,7 @@ def test_a_second_process_sees_telemetry_status_summary_and_the_daemon_alive(tmp
             received[topic].append((time.monotonic(), data))
 
     try:
-        with ZenohLink(SessionSpec(listen=(), connect=("tcp/127.0.0.1:7447",))) as client:  # the documented port
+        with ZenohLink(SessionSpec(listen=(), connect=(endpoint,))) as client:
             client.subscribe_telemetry(on_telemetry)
             deadline = time.monotonic() + 120
             while not received["summary"] and time.monotonic() < deadline:
@@ -51,7 +53,7 @@ def test_a_second_process_sees_telemetry_status_summary_and_the_daemon_alive(tmp
             proc.kill()
         out, err = proc.communicate()
     assert proc.returncode == ExitCode.INCOMPLETE, err[-3000:]  # the last run: 8 s, not to the path end
-    assert "listening on tcp/127.0.0.1:7447" in err  # the endpoint is logged at start
+    assert f"listening on {endpoint}" in err  # the endpoint is logged at start
     assert status["state"] in ("stopped", "aborted") and "pose_age_s" in status and "mode" in status
     assert summary == received["summary"][-1][1] and summary["final_state"] == "stopped"
     assert gone  # the token went with the daemon's session
@@ -67,3 +69,24 @@ def test_a_second_process_sees_telemetry_status_summary_and_the_daemon_alive(tmp
     modules = received["modules"][-1][1]["modules"]
     assert len(modules) >= 9 and all("temperature_c" in m and "faults" in m for m in modules)
     assert len(received["references"][-1][1]["horizontal"]) >= 9
+
+
+def test_a_scenario_file_alone_listens_on_the_documented_port(tmp_path):
+    """No lab file: zenoh on tcp/127.0.0.1:7447 (so that ctl finds the daemon), the emulator's discovery on its
+    default UDP port, in this test's own network namespace."""
+    scenario = private_scenario(tmp_path, duration_s=8.0)
+    text = yaml.safe_load(scenario.read_text())
+    del text["lab"], text["sim"]
+    scenario.write_text(yaml.safe_dump(text))
+    runs = tmp_path / "runs"
+    proc = cli_in_own_netns("run", "--with-sim", "--config", str(scenario), "--runs-dir", str(runs))
+    try:
+        wait_for_state(runs, "running", proc)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == ExitCode.OK, err[-3000:]
+    assert "listening on tcp/127.0.0.1:7447" in err and "no discovery" not in err, err[-3000:]
