@@ -104,19 +104,7 @@ def write_summary(folder: Path | str, summary: dict[str, Any]) -> Path:
     become null, numpy values plain numbers. OSError if it cannot be written (nothing is left behind)."""
     text = json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n"
     reserved = _reservation(folder)
-    target = Path(folder) / SUMMARY_NAME
-    if not reserved.exists():
-        return _write_atomically(target, text)
-    try:
-        with open(reserved, "r+b") as f:  # over blocks allocated at the start: no new room needed
-            f.write(text.encode("utf-8"))
-            f.truncate()
-        os.replace(reserved, target)
-    except OSError:
-        with contextlib.suppress(OSError):
-            reserved.unlink()
-        raise
-    return target
+    return _write_atomically(Path(folder) / SUMMARY_NAME, text, reserved if reserved.exists() else None)
 
 
 def _plain(value: Any) -> Any:
@@ -138,10 +126,14 @@ def _plain(value: Any) -> Any:
     return str(value)
 
 
-def _write_atomically(path: Path, text: str) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
+def _write_atomically(path: Path, text: str, tmp: Path | None = None) -> Path:
+    """``text`` into ``tmp`` (default: ``path`` + ``.tmp``), renamed to ``path``; a ``tmp`` that exists is written
+    over (a reservation's blocks: no new room needed). Nothing is left behind where that fails."""
+    tmp = tmp or path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
+        with open(tmp, "r+b" if tmp.exists() else "wb") as f:
+            f.write(text.encode("utf-8"))
+            f.truncate()
         os.replace(tmp, path)
     except OSError:
         with contextlib.suppress(OSError):
