@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +37,14 @@ LOG = logging.getLogger(__name__)
 # wait, about one control period's frames in real time (a fraction of a millisecond of GIL at a time, like
 # a reader woken at every frame) and large batches in lockstep (no GIL hand-over at every frame).
 NOTIFIER_TIMEOUT_S = 0.02
+# The tap's socket buffer: seconds of a busy bus (a frame takes ~1 KiB of it), so that a capture thread kept
+# off the CPU on a loaded machine catches up instead of the kernel dropping frames (its default is ~200 KiB,
+# a tenth of a second of the robot's bus). As root beyond net.core.rmem_max (SO_RCVBUFFORCE), else up to it.
+TAP_RECEIVE_BUFFER_BYTES = 8 << 20
+SO_RCVBUFFORCE = 33  # Linux (socket(7)); the socket module does not name it
+# The end of a capture is the moment stop() is called: frames the kernel stamped before it may still be on
+# their way to the tap (its backlog), so stop() reads on until one stamped later arrives, or the bus is quiet.
+END_QUIET_S = 0.1
 
 
 def open_tap(bus: can.BusABC) -> can.BusABC:
@@ -51,8 +60,19 @@ def open_tap(bus: can.BusABC) -> can.BusABC:
     if isinstance(bus, VirtualBus):
         return can.Bus(interface="virtual", channel=bus.channel_id)
     if isinstance(bus, SocketcanBus):
-        return can.Bus(interface="socketcan", channel=bus.channel)
+        tap = can.Bus(interface="socketcan", channel=bus.channel)
+        _enlarge_receive_buffer(tap.socket)
+        return tap
     raise ValueError(f"cannot tap a {type(bus).__name__}")
+
+
+def _enlarge_receive_buffer(sock) -> None:
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, TAP_RECEIVE_BUFFER_BYTES)
+            return
+        except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN
+            continue
 
 
 def bus_time(tap: can.BusABC) -> float:
@@ -102,11 +122,15 @@ class CanCapture:
         return cls(tap, path, clock_offset(log_clock, tap))
 
     def stop(self) -> int:
-        """Write what is still waiting, close the file and the tap; the number of frames written."""
+        """Write every frame stamped up to now (those still on their way included), close the file and the
+        tap; the number of frames written."""
+        end = bus_time(self.tap)
         self._notifier.stop()
         try:
-            for msg in iter(lambda: self.tap.recv(timeout=0), None):
+            while (msg := self.tap.recv(timeout=END_QUIET_S)) is not None:
                 self._listener.on_message_received(msg)
+                if msg.timestamp > end:  # delivered in order: everything stamped before it is in
+                    break
         finally:
             self._writer.stop()
             self.tap.shutdown()

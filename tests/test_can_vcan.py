@@ -32,6 +32,7 @@ RATE_SPAN_FRAMES = 50  # about one second at 50 Hz
 # kernel's, read back to back: a syscall each inside user-mode Linux (~0.1 ms). Before the two were read
 # around the tap's opening, every frame was 2-6 ms early there.
 STAMP_TOLERANCE_S = 1e-3
+WITNESS_BUFFER_BYTES = 8 << 20  # candump -r: its socket's buffer, seconds of the bus
 
 # The daemon side as its own process: one cycle (poll status, send references) on a fixed 50 Hz grid.
 DRIVER = """
@@ -191,8 +192,8 @@ def test_the_drivers_capture_holds_what_candump_sees_on_the_wire(processes, tmp_
     scenario_file = hil_support.scenario_file(tmp_path, CONFIG_DIR / "scenarios" / "hil_short.yaml")
     mission = load_mission(scenario_file)
     dump_file = tmp_path / "candump.log"
-    with dump_file.open("w") as sink:
-        dump = processes(["candump", "-L", CHANNEL], stdout=sink)
+    with dump_file.open("w") as sink:  # the witness with seconds of socket buffer: on a loaded machine it kept ~half
+        dump = processes(["candump", "-L", "-r", str(WITNESS_BUFFER_BYTES), CHANNEL], stdout=sink)
     modules = processes([sys.executable, "-m", "sim_plant.joint_modules", "--robot", str(mission.robot_path),
                          "--channel", CHANNEL, "--plant-share", "0.1"])
     assert modules.stdout.readline().strip() == "joint modules running", modules.stderr.read()
@@ -209,12 +210,18 @@ def test_the_drivers_capture_holds_what_candump_sees_on_the_wire(processes, tmp_
     captured = parse_candump_log(capture_file.read_text())
     references = len(mission.robot.modules) * seconds * mission.scenario.control.rate_hz
     assert len(captured) > 1.5 * references  # both directions
-    # candump ran before and after the capture: take its frames from the capture's first to its last (the
-    # two round the kernel's nanosecond stamp to microseconds differently). Every frame candump saw is in
-    # the capture, in the same order and at the same time; under load candump's own socket may drop some
-    # (seen under user-mode Linux), so the capture may hold more.
-    start = min((k for k, f in enumerate(frames) if f[2:] == captured[0][2:]), key=lambda k: abs(frames[k][0] - captured[0][0]))
-    witnessed = [f for f in frames[start:] if f[0] <= captured[-1][0] + 1e-3]
+    # candump ran before and after the capture: take its frames from the capture's first to its last, each
+    # found by its content at the nearest time (the two round the kernel's nanosecond stamp to microseconds
+    # differently, and the capture's stamps are moved by its clock offset). Not up to the last one's time plus
+    # the tolerance: the frames of that millisecond after the capture's end are not the capture's (that raced
+    # the bus: "candump saw 281#...; the capture has not"). Every frame candump saw is in the capture, in the
+    # same order and at the same time; under load candump's own socket may drop some, so the capture may hold more.
+    def nearest(frame) -> int:
+        return min((k for k, f in enumerate(frames) if f[2:] == frame[2:]), key=lambda k: abs(frames[k][0] - frame[0]))
+
+    start, end = nearest(captured[0]), nearest(captured[-1])
+    assert abs(frames[end][0] - captured[-1][0]) <= STAMP_TOLERANCE_S, "candump did not see the capture's last frame"
+    witnessed = frames[start:end + 1]
     # A frame candump dropped is passed over by its time, never matched to a later frame of the same
     # content (the counters in the frames wrap after 256).
     k = 0
