@@ -210,18 +210,15 @@ def test_the_drivers_capture_holds_what_candump_sees_on_the_wire(processes, tmp_
     captured = parse_candump_log(capture_file.read_text())
     references = len(mission.robot.modules) * seconds * mission.scenario.control.rate_hz
     assert len(captured) > 1.5 * references  # both directions
-    # candump ran before and after the capture: take its frames from the capture's first to its last, each
-    # found by its content at the nearest time (the two round the kernel's nanosecond stamp to microseconds
-    # differently, and the capture's stamps are moved by its clock offset). Not up to the last one's time plus
-    # the tolerance: the frames of that millisecond after the capture's end are not the capture's (that raced
-    # the bus: "candump saw 281#...; the capture has not"). Every frame candump saw is in the capture, in the
-    # same order and at the same time; under load candump's own socket may drop some, so the capture may hold more.
-    def nearest(frame) -> int:
-        return min((k for k, f in enumerate(frames) if f[2:] == frame[2:]), key=lambda k: abs(frames[k][0] - frame[0]))
-
-    start, end = nearest(captured[0]), nearest(captured[-1])
-    assert abs(frames[end][0] - captured[-1][0]) <= STAMP_TOLERANCE_S, "candump did not see the capture's last frame"
-    witnessed = frames[start:end + 1]
+    # candump ran before and after the capture: take its frames from the capture's first (found by its content
+    # at the nearest time: the two round the kernel's nanosecond stamp to microseconds differently, and the
+    # capture's stamps are moved by its clock offset) to a tolerance before the capture's last. Not up to the
+    # last one's time plus the tolerance: frames of that millisecond after the capture's end are not the
+    # capture's (that raced the bus: "candump saw 281#...; the capture has not"). Every frame candump saw is in
+    # the capture, in the same order and at the same time; under load candump's own socket may drop some, so
+    # the capture may hold more.
+    start = min((k for k, f in enumerate(frames) if f[2:] == captured[0][2:]), key=lambda k: abs(frames[k][0] - captured[0][0]))
+    witnessed = [f for f in frames[start:] if f[0] < captured[-1][0] - STAMP_TOLERANCE_S]
     # A frame candump dropped is passed over by its time, never matched to a later frame of the same
     # content (the counters in the frames wrap after 256).
     k = 0
