@@ -107,6 +107,7 @@ class FaultKind(StrEnum):
     # found by the daemon's CAN driver (drivers.joint_bus): the references do not reach a module, or any
     REFERENCES_MISSED = "references_missed", True  # the interface refused them for the module's watchdog timeout
     BUS_OFF = "bus_off", True  # the CAN interface went bus-off (an error frame with CAN_ERR_BUSOFF); node 0: the bus
+    LOG_LOST = "log_lost"  # the run log cannot be written (a full disk, a file-size limit, its writer gone)
 
     @property
     def cleared(self) -> str:
@@ -151,6 +152,7 @@ class StopReason(StrEnum):
     ESTIMATE_NON_FINITE = "estimate_non_finite", ExitCode.FAULT, True, "estimate not finite: {detail}"
     PLANT_NON_FINITE = "plant_non_finite", ExitCode.FAULT, True, "plant state not finite: {detail}"
     MOCAP_FAULT = "mocap_fault", ExitCode.FAULT, True, "{detail}"  # frozen or implausible poses (issue 23)
+    LOG_LOST = "log_lost", ExitCode.FAULT, True, "run log lost: {detail}"
 
     @property
     def mission_end(self) -> bool:
