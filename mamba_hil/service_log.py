@@ -23,8 +23,10 @@ from mamba_hil.visible_text import visible
 
 LEVELS = ("debug", "info", "warning", "error")
 DEFAULT_LEVEL = "info"  # every command's: state changes, mode switches and faults are shown, chatter is not
-# Loggers whose repeated messages are thinned out (a driver retrying a connection forever).
-RETRYING_LOGGERS = ("drivers.qtm_mocap",)
+# The loggers of one activity that may retry forever (the QTM client reconnecting: its connection attempt
+# logs from drivers.qtm_connect, the stream's state from drivers.qtm_mocap): their repeated messages are
+# thinned out together, so the stream coming back (any other message of the group) starts the count afresh.
+RETRYING_LOGGERS = ("drivers.qtm_connect", "drivers.qtm_mocap", "drivers.qtm_capture")
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
 
@@ -66,11 +68,14 @@ class JournalFormatter(VisibleFormatter):
 class RepeatBackoff(logging.Filter):
     """Lets a repeated message (same template) through after 1, 2, 4 ... ``max_interval_s`` seconds.
 
-    Any other message of the logger starts the count afresh (e.g. "QTM streaming" after "not reachable").
+    Any other message starts the count afresh (e.g. "QTM streaming" after "not reachable"). ``loggers``:
+    judge only the records of these loggers (as a handler's filter), let every other record through.
     """
 
-    def __init__(self, first_interval_s: float = 1.0, max_interval_s: float = 300.0) -> None:
+    def __init__(self, first_interval_s: float = 1.0, max_interval_s: float = 300.0,
+                 loggers: tuple[str, ...] | None = None) -> None:
         super().__init__()
+        self.loggers = loggers
         self.first_interval_s = first_interval_s
         self.max_interval_s = max_interval_s
         self._template: object = None
@@ -79,6 +84,8 @@ class RepeatBackoff(logging.Filter):
         self._held = 0
 
     def filter(self, record: logging.LogRecord) -> bool:
+        if self.loggers is not None and record.name not in self.loggers:
+            return True
         if record.msg != self._template:
             self._template, self._interval_s, self._held = record.msg, self.first_interval_s, 0
             self._next_s = record.created + self._interval_s
@@ -106,7 +113,4 @@ def setup(level: str = DEFAULT_LEVEL) -> None:
         root.removeHandler(old)
     root.addHandler(handler)
     root.setLevel(level.upper())
-    for name in RETRYING_LOGGERS:
-        logger = logging.getLogger(name)
-        if not any(isinstance(f, RepeatBackoff) for f in logger.filters):
-            logger.addFilter(RepeatBackoff())
+    handler.addFilter(RepeatBackoff(loggers=RETRYING_LOGGERS))

@@ -96,3 +96,47 @@ def test_the_daemon_notifies_systemd_and_logs_for_journald(tmp_path):
     assert not any(re.search(r"\d{4}-\d\d-\d\d \d\d:\d\d", line) for line in lines)  # journald stamps the time
     assert "<6>mamba_hil.run: state wait -> armed (poses valid and every module reporting)" in lines
     assert any(line.startswith("<6>mamba_hil.run: run ended: stopped") for line in lines)
+
+
+def test_an_unreachable_qtm_is_logged_ever_more_rarely_through_the_real_loggers(monkeypatch):
+    """The README's promise, on the loggers the messages really come from: the QTM client's connection
+    attempt (drivers.qtm_connect) fails every second, the stream coming back (drivers.qtm_mocap) resets."""
+    import asyncio
+    import io
+
+    from drivers.qtm_connect import connect
+    from mamba_hil import service_log
+
+    stream = io.StringIO()
+    monkeypatch.setattr(service_log.sys, "stderr", stream)
+    service_log.setup("info")
+    try:
+        caught: list[logging.LogRecord] = []
+        catcher = logging.Handler()
+        catcher.emit = caught.append  # type: ignore[method-assign]
+        logging.getLogger().addHandler(catcher)
+        assert asyncio.run(connect("127.0.0.1", port=free_port(), timeout=2)) is None
+        logging.getLogger().removeHandler(catcher)
+        (failure,) = [r for r in caught if "not reachable" in r.getMessage()]
+        assert failure.name == "drivers.qtm_connect"
+        stream.seek(0)
+        stream.truncate()
+
+        def replay(name: str, msg: str, args: tuple, t: float) -> None:
+            record = logging.LogRecord(name, logging.WARNING, __file__, 1, msg, args, None)
+            record.created = t
+            logging.getLogger(name).handle(record)
+
+        base = failure.created + 100.0
+        replay("drivers.qtm_mocap", "QTM streaming %s", ("head",), base - 1.0)  # the stream was up
+        stream.seek(0)
+        stream.truncate()
+        for t in range(600):  # then QTM went away: a connection attempt fails every second for 10 min
+            replay(failure.name, failure.msg, failure.args, base + t)
+        lines = [line for line in stream.getvalue().splitlines() if "not reachable" in line]
+        assert len(lines) == 10, lines  # 0, 1, 3, 7 ... 555 s: 1, 2, 4 ... 300 s apart, not 600 lines
+        replay("drivers.qtm_mocap", "QTM streaming %s", ("head",), base + 600.5)
+        replay(failure.name, failure.msg, failure.args, base + 601.0)  # the next failure after it: at once
+        assert stream.getvalue().splitlines()[-1].endswith(failure.getMessage())
+    finally:
+        logging.getLogger().handlers.clear()
