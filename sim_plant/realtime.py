@@ -55,8 +55,7 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
         raise
     if ready is not None:
         ready.set()
-    LOG.info("sim: QTM on %s:%d, CAN %s/%s", mission.lab.qtm.host, server.port,
-             mission.lab.can.interface, mission.lab.can.channel)
+    LOG.info("sim: QTM on %s:%d, CAN %s", mission.lab.qtm.host, server.port, robot.bus_description)
     loop = asyncio.get_running_loop()
     installed = []
     if stop is None:

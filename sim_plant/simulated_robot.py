@@ -161,6 +161,12 @@ class SimulatedRobot:
         return {"modules": vars(self.modules.stats),
                 **({"can_frames_lost": dict(self._lossy.lost)} if self._lossy is not None else {})}
 
+    @property
+    def bus_description(self) -> str:
+        """The CAN bus the modules are on, as python-can names it (``socketcan channel 'vcan0'``,
+        ``in-process channel '…'``): what the robot uses, whatever the lab file says."""
+        return str(self.modules.bus.channel_info)
+
     def close(self) -> None:
         self.modules.close()
         for end in (self._lossy, self._owned_bus):

@@ -44,3 +44,22 @@ def test_an_embedded_sim_leaves_the_signals_to_its_host(tmp_path):
 
     handled, still_running, frames = asyncio.run(scenario())
     assert handled == 2 and still_running and frames > 0
+
+
+def test_the_sim_names_the_bus_it_really_uses(tmp_path, caplog):
+    """`run --with-sim` hands the sim an in-process bus while the lab file says socketcan/vcan0: the log
+    names the in-process bus, not the lab file's interface."""
+    from mamba_hil.can_wiring import inprocess_pair
+
+    mission = load_mission(private_scenario(tmp_path, CONFIG_DIR / "scenarios" / "hil_short.yaml"))
+    qtm = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})
+    mission = dataclasses.replace(mission, lab=mission.lab.model_copy(update={"qtm": qtm}))
+    assert mission.lab.can.interface == "socketcan"
+    sim_bus, daemon_bus = inprocess_pair(mission.lab.can)
+    try:
+        with caplog.at_level("INFO", logger="sim_plant.realtime"):
+            asyncio.run(run_sim(mission, bus=sim_bus, duration_s=0.1))
+    finally:
+        daemon_bus.shutdown()
+    (line,) = [r.getMessage() for r in caplog.records if r.getMessage().startswith("sim: QTM on")]
+    assert "in-process" in line and "socketcan" not in line, line
