@@ -43,7 +43,8 @@ SUMMARY = "summary.json"
 # Wall-clock measurements: they differ between two runs of the same code. Channel -> field names.
 IGNORED: dict[str, frozenset[str]] = {
     "/loop_timing": frozenset({"compute"}),
-    SUMMARY: frozenset({"wall_time_s", "sim_wall_ratio", "loop_timing.compute_ms_p50", "loop_timing.compute_ms_p99"}),
+    SUMMARY: frozenset({"wall_time_s", "sim_wall_ratio", "loop_timing.compute_ms_p50", "loop_timing.compute_ms_p99",
+                        "loop_timing.pose_to_refs_ms_p50", "loop_timing.pose_to_refs_ms_p99"}),
 }
 
 

@@ -67,6 +67,7 @@ class LockstepClock:
         self._streamed = 0  # the server's packets_streamed at the last delivery
         self._realtime = realtime
         self._wall0: float | None = None
+        self._last_wall: float | None = None  # in realtime: when the previous tick began, on the wall clock
 
     def __call__(self) -> float:
         """The clock callable of the daemon's components."""
@@ -76,10 +77,13 @@ class LockstepClock:
         return self.t
 
     async def next_tick(self) -> Tick:
-        if self._realtime:
+        period: float | None = self.period
+        if self._realtime:  # the period the loop really had, so the summary's jitter is the wall clock's
             if self._wall0 is None:
                 self._wall0 = time.perf_counter()
             await asyncio.sleep(max(0.0, self._wall0 + self.t - time.perf_counter()))
+            wall, last = time.perf_counter(), self._last_wall
+            period, self._last_wall = (None if last is None else wall - last), wall
         self._robot.step(self._substeps)
         self._robot.publish()
         self.t = self.ticks * self.period + self.period
@@ -92,7 +96,7 @@ class LockstepClock:
             await asyncio.sleep(0)
         if self.before_tick is not None:
             self.before_tick(self.t)
-        return Tick(self.t, self.period)
+        return Tick(self.t, period)
 
     def ticked(self, tick: Tick) -> None:
         self._robot.tick_modules(tick.t)

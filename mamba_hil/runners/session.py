@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
@@ -113,6 +114,8 @@ class DaemonCore:
         self.loop = ControlLoop(mission, sink=self._held)
         self.timing = TimingStats(1.0 / mission.scenario.control.rate_hz)
         bus.take_received()  # statuses from before this run (a persistent daemon between runs) are not its own
+        # When the first pose since the last tick arrived, on the wall clock: pose -> references is the
+        # daemon's own work and waiting, which a simulated clock (lockstep) cannot see.
         self._pending_pose_arrival: float | None = None
         self._vertical_refs = [0.0] * sum(1 for m in mission.robot.modules if m.axis == "vertical")
         self._ticks = 0
@@ -139,7 +142,7 @@ class DaemonCore:
         now = self.clock()
         self.loop.on_pose(sample, now, source)
         if self._pending_pose_arrival is None:
-            self._pending_pose_arrival = now
+            self._pending_pose_arrival = time.perf_counter()
 
     def on_command(self, command) -> bool:
         """A command from zenoh (drivers.wire_json.Command) or the command line; whether it was accepted."""
@@ -183,7 +186,7 @@ class DaemonCore:
         command = self.loop.tick(now, self.health())
         sent = self.bus.send_references(command.horizontal, command.enable)
         if self._pending_pose_arrival is not None:
-            self.timing.latencies.append(self.clock() - self._pending_pose_arrival)
+            self.timing.latencies.append(time.perf_counter() - self._pending_pose_arrival)
             self._pending_pose_arrival = None
         # Bookkeeping after the references are out: off the latency path.
         self._held.release()
