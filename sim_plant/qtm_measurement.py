@@ -3,7 +3,8 @@
 A small state machine with QTM's reply texts and the events each command causes, in QTM's order
 (the server sends them after the reply). Frames stream while a measurement is open (preview,
 waiting for the trigger, capturing, or a file playing "RT from file"); a capture records the head
-body's measured poses, and Save writes them, as JSON, inside ``sim.mocap.server.save_dir`` only.
+body's measured poses, and Save writes them, as JSON, inside ``sim.mocap.server.save_dir`` only
+(default ``qtm-measurements`` under the working directory, beside ``runs/``).
 Load accepts any name: the emulator plays its simulation as if from that file.
 """
 
@@ -171,7 +172,7 @@ class Measurement:
     def _save_path(self, name: str) -> Path:
         """``name`` inside the configured directory; anything that resolves outside it is refused."""
         if self._settings.save_dir is None:
-            raise CommandRefused("Saving is off in the emulator: set sim.mocap.server.save_dir")
+            raise CommandRefused("Saving is off in the emulator (sim.mocap.server.save_dir: null)")
         root = Path(self._settings.save_dir).resolve()
         target = (root / name).resolve()
         if target == root or not target.is_relative_to(root):

@@ -236,3 +236,20 @@ def test_control_needs_control_and_the_password(tmp_path) -> None:
     assert set(replies.values()) == {"b'You must be master to issue this command'"}
     assert all("outside" in text for text in outside)
     assert not (tmp_path / "escape.qtm").exists()
+
+
+def test_save_works_out_of_the_box_beside_the_run_folders_and_stays_contained(tmp_path, monkeypatch):
+    """qtm-rt's control example saves its capture: with no save_dir in the scenario the emulator saves
+    under the directory it runs in (beside runs/), and still nowhere outside it."""
+    from mamba_hil.config.scenario import QtmServerSim
+    from sim_plant.qtm_measurement import CommandRefused, Measurement
+
+    monkeypatch.chdir(tmp_path)
+    measurement = Measurement(QtmServerSim(), capture_rate_hz=100.0)
+    for name in ("start", "stop"):
+        measurement.command(name, "", 0)
+    assert measurement.command("save", "Demo.qtm", 0)[0] == "Measurement saved"
+    assert (tmp_path / "qtm-measurements" / "Demo.qtm").is_file()
+    with pytest.raises(CommandRefused, match="outside"):
+        measurement.command("save", "../escaped.qtm", 0)
+    assert not (tmp_path / "escaped.qtm").exists()

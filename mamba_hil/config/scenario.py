@@ -172,7 +172,9 @@ class QtmServerSim(StrictModel):
     """The emulated QTM server's own settings: control, files, limits, discovery."""
 
     password: text(256) | None = None  # TakeControl password; None: any password is accepted, as in QTM
-    save_dir: FilePath | None = None  # Save writes inside this directory only; None: Save is refused
+    # Save writes inside this directory only (a relative one: under the directory the sim runs in, beside its
+    # runs/, where a user looks first); null: Save is refused
+    save_dir: FilePath | None = "qtm-measurements"
     start_on_trigger: bool = False  # Start waits for Trig (General/Start_On_Trigger_Software)
     udp_allowed_hosts: list[HostAddress] = Field(default=[], max_length=64)  # UDP targets besides loopback
     max_connections: int = Field(default=32, ge=1, le=1024)
