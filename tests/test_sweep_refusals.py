@@ -235,3 +235,21 @@ def test_sweep_plot_on_any_hostile_file_is_bounded_and_one_line(tmp_path, capsys
     else:
         assert err == ""
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss < 1024 * 1024  # KiB: the test process's peak, < 1 GB
+
+
+def test_the_clearance_map_makes_a_small_violation_unmistakable():
+    """A -0.03 m clearance beside +0.5 m elsewhere: its cell is at the red end of the scale (not nearly
+    white on a +-0.5 m one), hatched, and its value is printed in it."""
+    import matplotlib.collections
+
+    from mamba_hil.sweep import plots
+
+    clearance = np.array([[0.5, 0.2], [-0.03, 0.4]])
+    norm = plots.clearance_norm(clearance)
+    assert norm(-0.03) <= 0.01 and norm(0.0) == 0.5 and norm(0.5) >= 0.99
+    fig = plots._map(np.array([1.0, 2.0]), np.array([1.0, 2.0]), clearance, "a", "b", "t", "m", "RdBu", norm,
+                     "+.2f", clearance < 0)
+    (ax, _) = fig.axes
+    assert {t.get_text() for t in ax.texts} == {"+0.50", "+0.20", "-0.03", "+0.40"}
+    hatched = [c for c in ax.collections if isinstance(c, matplotlib.collections.Collection) and c.get_hatch()]
+    assert len(hatched) == 1

@@ -16,12 +16,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+from matplotlib.colors import Normalize, TwoSlopeNorm
 from matplotlib.figure import Figure
 
 from mamba_hil.sweep.results import RESULTS_FILE, ResultsFileError, open_table, read_columns
 
 FIGURES = ("min_clearance.png", "violations.png", "final_cross_track.png")
 MAX_MAP_VALUES = 400  # distinct values along one axis of a map (a cell each)
+MAX_LABELLED_CELLS = 400  # a map of at most this many cells has each cell's value printed in it
 _DPI = 110
 _METRICS = {"status": pa.types.is_string, "min_clearance_min_m": pa.types.is_floating,
             "r_s_violated": pa.types.is_boolean, "final_cross_track_mean_m": pa.types.is_floating}
@@ -96,15 +98,40 @@ class _Maps:
         return np.asarray(xs), np.asarray(ys), clearance, fraction
 
 
-def _map(xs, ys, z, x: str, y: str, title: str, label: str, cmap: str, vmin=None, vmax=None) -> Figure:
-    fig = Figure(figsize=(6.4, 4.8))
+def _map(xs, ys, z, x: str, y: str, title: str, label: str, cmap: str, norm: Normalize, fmt: str,
+         marked: np.ndarray | None = None) -> Figure:
+    """A map of ``z`` over the two axes; ``marked`` cells (violations) are hatched, and on a small grid every
+    cell shows its value, so that a reader needs neither the colour bar nor good eyes."""
+    fig = Figure(figsize=(6.4, 4.8), layout="constrained")
     ax = fig.add_subplot()
-    mesh = ax.pcolormesh(xs, ys, z, shading="nearest", cmap=cmap, vmin=vmin, vmax=vmax)
+    mesh = ax.pcolormesh(xs, ys, z, shading="nearest", cmap=cmap, norm=norm)
     fig.colorbar(mesh, ax=ax, label=label)
+    if marked is not None and marked.any():
+        ax.pcolor(xs, ys, np.ma.masked_where(~marked, np.ones_like(z)), shading="nearest", hatch="xx",
+                  facecolor="none", edgecolor="black", linewidth=0.0)
+    if z.size <= MAX_LABELLED_CELLS:
+        for (row, col), value in np.ndenumerate(z):
+            if not math.isfinite(value):
+                continue
+            if marked is not None and marked[row, col]:  # on a white patch, readable over the hatching
+                ax.text(xs[col], ys[row], format(value, fmt), ha="center", va="center", fontsize=7, color="black",
+                        bbox={"boxstyle": "round,pad=0.15", "facecolor": "white", "edgecolor": "none"})
+            else:
+                ax.text(xs[col], ys[row], format(value, fmt), ha="center", va="center", fontsize=7,
+                        color="white" if abs(norm(value) - 0.5) > 0.3 else "black")
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     ax.set_title(title)
     return fig
+
+
+def clearance_norm(clearance: np.ndarray) -> TwoSlopeNorm:
+    """Red below the r_s boundary, blue above, white at it: each side scaled to its own worst value, so a
+    violation of 3 cm is as red as one of 30 cm would be beside 0.5 m of clearance elsewhere."""
+    finite = clearance[np.isfinite(clearance)]
+    low = min(float(finite.min(initial=0.0)), -1e-3)
+    high = max(float(finite.max(initial=0.0)), 1e-3)
+    return TwoSlopeNorm(vcenter=0.0, vmin=low, vmax=high)
 
 
 def save_sweep_figures(out: Path | str, x: str, y: str, figures_dir: Path | str | None = None) -> list[Path]:
@@ -124,12 +151,12 @@ def save_sweep_figures(out: Path | str, x: str, y: str, figures_dir: Path | str 
 
 def _draw(maps: _Maps, x: str, y: str, dest: Path) -> list[Path]:
     xs, ys, clearance, fraction = maps.grids()
-    worst = float(np.nanmax(np.abs(clearance), initial=0.0)) if np.isfinite(clearance).any() else 0.0
-    worst = worst or 1.0
+    violated = np.isfinite(clearance) & (clearance < 0.0)
     figs = [
-        _map(xs, ys, clearance, x, y, "worst clearance to r_s over the other axes", "min clearance [m]",
-             "RdBu", -worst, worst),
-        _map(xs, ys, fraction, x, y, "r_s violated (fraction of points)", "fraction violated", "Reds", 0.0, 1.0),
+        _map(xs, ys, clearance, x, y, "worst clearance to r_s over the other axes (hatched: r_s entered)",
+             "min clearance [m] (0: the r_s boundary)", "RdBu", clearance_norm(clearance), "+.2f", violated),
+        _map(xs, ys, fraction, x, y, "r_s violated (fraction of points)", "fraction violated", "Reds",
+             Normalize(0.0, 1.0), ".0%", np.isfinite(fraction) & (fraction > 0.0)),
     ]
     track = np.concatenate(maps.cross_track)
     hist = Figure(figsize=(6.4, 4.0))
