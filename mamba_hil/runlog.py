@@ -180,14 +180,17 @@ class _Reader:
 
     def read(self, stream: BinaryIO) -> None:
         self._expansion_max = EXPANSION_MAX * os.fstat(stream.fileno()).st_size + CHUNK_MAX_BYTES
-        if stream.read(len(MAGIC)) != MAGIC:
-            raise InvalidMagic(b"")
+        magic = stream.read(len(MAGIC))
+        if magic != MAGIC:
+            if MAGIC.startswith(magic):  # empty, or cut inside the magic: a log killed before its first flush
+                return
+            raise InvalidMagic(magic)
         try:
             for opcode, body in self._records(stream):
                 if opcode == _OP_HEADER:
                     self.started = True
-                elif opcode == _OP_FOOTER:
-                    self.complete = True
+                elif opcode == _OP_FOOTER:  # complete with the closing magic after it, as MCAP ends a file
+                    self.complete = stream.read(len(MAGIC)) == MAGIC
                     return
                 elif opcode == _OP_CHUNK:
                     for inner_op, inner in _inner_records(self._decompress(body)):

@@ -230,8 +230,10 @@ def test_send_failures_are_counted_not_raised():
             raise can.CanOperationError("bus off")
 
     bus = JointBus(SPEC, bus=RefusingBus())
-    bus.send_references(np.zeros(ROBOT.n_joints))
-    assert bus.stats.tx_errors == len(ROBOT.modules) and bus.stats.tx == 0
+    for tick in range(1, 3):  # an interface that refuses a frame for good is not asked again in the tick,
+        bus.send_references(np.zeros(ROBOT.n_joints))  # but again in the next
+        assert bus.stats.tx_errors == tick and bus.stats.tx == 0
+        assert bus.stats.refused_references == tick * len(ROBOT.modules)
     assert bus.poll() == 0 and bus.stats.rx_errors == 1
 
 

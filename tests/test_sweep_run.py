@@ -5,9 +5,11 @@ mid-point leaves no run folder behind, and a scheduler whose workers come late i
 
 import glob
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -71,8 +73,16 @@ def test_a_million_points_start_at_once_and_ctrl_c_keeps_the_finished_ones_in_on
 
 
 def test_a_lockstep_worker_killed_mid_point_leaves_no_run_folder(tmp_path):
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
+    # A short TMPDIR of the test's own: the forkserver's AF_UNIX socket lives there (at most 107 bytes of
+    # path), and an xdist worker's tmp_path is longer than that.
+    tmp = Path(tempfile.mkdtemp(prefix="mh-sweep-", dir="/tmp"))
+    try:
+        _killed_worker_leaves_nothing(tmp_path, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _killed_worker_leaves_nothing(tmp_path, tmp) -> None:
     spec = write_spec(tmp_path, {"duration_s": [3.0]}, SCENARIOS / "hil_short.yaml", "lockstep")
     run = sweep([str(spec), "--out", str(tmp_path / "out"), "--workers", "1", "--dashboard", "off"],
                 env={**os.environ, "TMPDIR": str(tmp)})

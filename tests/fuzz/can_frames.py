@@ -42,6 +42,8 @@ END = 0xFF  # length byte that ends the frames: the references follow
 class _Bus:
     """Hands out the fuzzed frames (or an interface error) and records what is sent."""
 
+    channel_info = "fuzzed frames"  # python-can's name of a bus, which the driver's can.log takes
+
     def __init__(self, incoming: list[can.Message | None]) -> None:
         self.incoming = incoming
         self.sent: list[can.Message] = []
@@ -87,14 +89,17 @@ def parse(data: bytes) -> tuple[list[can.Message | None], bytes]:
 
 
 def expected_class(msg: can.Message) -> tuple[str, dict | None]:
-    """What the protocol says about ``msg``, decided with cantools: (class, decoded status or None)."""
+    """What the protocol says about ``msg``, decided with cantools: (class, decoded status or None).
+    An error frame is the interface's report (its ID holds the error classes), whatever its ID."""
+    if msg.is_error_frame:
+        return "error_frames", None
     if msg.is_extended_id:
         return "unknown_id", None
     try:
         message = DB.get_message_by_frame_id(msg.arbitration_id)
     except KeyError:
         return "unknown_id", None
-    if msg.is_error_frame or msg.is_remote_frame or msg.is_fd or len(msg.data) != message.length:
+    if msg.is_remote_frame or msg.is_fd or len(msg.data) != message.length:
         return "malformed", None
     values = message.decode(bytes(msg.data), decode_choices=False)
     for signal in message.signals:
@@ -139,7 +144,7 @@ def test_one_input(data: bytes) -> None:
     assert reads == bus.stats.rx == len(received)
     assert bus.stats.rx_errors == len(frames) - len(received)
 
-    counts = {"status": 0, "unknown_id": 0, "malformed": 0, "foreign": 0}
+    counts = {"status": 0, "unknown_id": 0, "malformed": 0, "foreign": 0, "error_frames": 0}
     last: dict[int, dict] = {}
     for msg in received:
         kind, values = expected_class(msg)
@@ -147,7 +152,7 @@ def test_one_input(data: bytes) -> None:
         if values is not None:
             last[msg.arbitration_id - 0x280] = values
     s = bus.stats
-    assert (s.status, s.unknown_id, s.malformed, s.foreign) == tuple(counts.values()), (s, counts)
+    assert (s.status, s.unknown_id, s.malformed, s.foreign, s.error_frames) == tuple(counts.values()), (s, counts)
     check_status(bus, last)
 
     phi = np.frombuffer(tail[:len(tail) // 8 * 8], dtype="<f8") if len(tail) >= 8 else bus.joint_angles()

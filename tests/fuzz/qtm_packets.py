@@ -28,7 +28,7 @@ import atheris
 
 with atheris.instrument_imports(include=["drivers", "qtm_rt"]):
     from drivers.qtm_connect import PACKET_TYPES, CheckedProtocol
-    from drivers.qtm_mocap import MAX_POSITION_MM, RESTART_EVENTS, QtmDriverSpec, QtmMocap, _Session
+    from drivers.qtm_mocap import MAX_POSITION_MM, RESTART_BACK_S, RESTART_EVENTS, QtmDriverSpec, QtmMocap, _Session
     from mamba_vocabulary.samples import PoseSample
     from drivers.qtm_wire import MAX_PACKET
 
@@ -112,14 +112,16 @@ def check_sample(sample: PoseSample) -> None:
 
 
 def check_order(delivered: list[PoseSample | str]) -> None:
-    """Frames and timestamps increase between two samples unless a restart event came between."""
+    """Frames and timestamps increase between two samples unless a restart event came between, or both went
+    back by more than RESTART_BACK_S (QTM numbers a new measurement afresh; its event may come after it)."""
     last: PoseSample | None = None
     for item in delivered:
         if isinstance(item, str):
             last = None
             continue
         if last is not None:
-            assert item.frame > last.frame and item.t > last.t, (last, item)
+            restarted = item.frame < last.frame and item.t < last.t - RESTART_BACK_S
+            assert restarted or (item.frame > last.frame and item.t > last.t), (last, item)
         last = item
 
 
@@ -141,7 +143,7 @@ def test_one_input(data: bytes) -> None:
     transport = _Transport()
     protocol.connection_made(transport)
     session = _Session(_Connection(), asyncio.Event(), body_index=(flags >> 1) & 3, euler=bool(flags & 1),
-                       frame_step=10)
+                       frame_step=10, capture_hz=100.0)  # the stream's 10 Hz of QTM's 100 Hz capture
     mocap._session = session
     protocol.set_on_packet(lambda packet: mocap._on_packet(session, packet))
     protocol._start_streaming = False  # the stream is running: the handshake is behind us
