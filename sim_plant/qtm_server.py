@@ -115,6 +115,9 @@ def _parameters_packet(version: tuple[int, int], sections: frozenset[str], rate_
                                           cameras=cameras, start_on_trigger=start_on_trigger))
 
 
+MAX_AWAITING_CURRENT = 8  # GetCurrentFrame requests of one client held for a new measurement's first frame
+
+
 @dataclass
 class _Frame:
     """One capture frame: the measured pose, turned into QTM's components only when a packet of it is
@@ -256,6 +259,8 @@ class QtmServer:
         self.packets_streamed = 0  # data packets handed to a TCP connection or the UDP socket
         self._pending: deque[_Frame] = deque()
         self._latest: _Frame | None = None
+        # GetCurrentFrame asked while a new measurement has no frame yet: answered with its first, as QTM does
+        self._awaiting_current: list[tuple[_Client, tuple[Component, ...]]] = []
         self._clients: set[_Client] = set()
         self._master: _Client | None = None
         self._state = Event.EventConnected
@@ -407,6 +412,10 @@ class QtmServer:
         self._latest = frame
         if not self._measurement.streams:
             return
+        awaiting, self._awaiting_current = self._awaiting_current, []
+        for client, components in awaiting:
+            if client in self._clients:
+                client.send(frame.packet(components))
         for client in list(self._clients):
             stream = client.stream
             if stream is not None and frame.number % stream.divisor == 0:
@@ -577,7 +586,12 @@ class QtmServer:
         except ValueError as exc:
             client.send(codec.error(str(exc)))
             return
-        if self._latest is None or not self._measurement.streams:
+        if not self._measurement.streams:
+            client.send(codec.no_more_data())
+        elif self._latest is None and self._renumber and (
+                sum(c is client for c, _ in self._awaiting_current) < MAX_AWAITING_CURRENT):
+            self._awaiting_current.append((client, components))  # a measurement just begun: its first frame
+        elif self._latest is None:
             client.send(codec.no_more_data())
         else:
             client.send(self._latest.packet(components))
