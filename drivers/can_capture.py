@@ -82,8 +82,9 @@ def _enlarge_receive_buffer(sock) -> None:
 
 
 def bus_time(tap: can.BusABC) -> float:
-    """Now, on the clock ``tap`` stamps frames with."""
-    return tap.clock() if isinstance(tap, InProcessBus) else time.time()
+    """Now, on the clock ``tap`` stamps frames with: for the in-process bus its channel's time, which a wait
+    for the wire may have moved on beyond the ends' clock (in lockstep)."""
+    return tap.now() if isinstance(tap, InProcessBus) else time.time()
 
 
 def clock_offset(log_clock: Callable[[], float], tap: can.BusABC) -> float:

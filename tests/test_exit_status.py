@@ -89,7 +89,10 @@ def test_demo_aborted_by_a_second_signal_exits_aborted(tmp_path):
 
 def test_run_that_never_starts_exits_not_started(tmp_path):
     runs = tmp_path / "runs"
-    scenario = private_scenario(tmp_path, HIL_SHORT, control={"wait_timeout_s": 0.01})
+    # One module never reports (a silent module from the start): the wait for every module cannot end,
+    # however fast the poses come (a wait of 0.01 s alone was won by the poses and modules under load).
+    scenario = private_scenario(tmp_path, HIL_SHORT, control={"wait_timeout_s": 1.0},
+                                sim={"faults": [{"at_s": 0.0, "kind": "silent", "node": 3}]})
     status, out, err = finished(cli("run", "--with-sim", "--config", str(scenario), "--runs-dir", str(runs),
                             "--qtm-port", str(free_port())))
     assert status == ExitCode.NOT_STARTED, err[-3000:]

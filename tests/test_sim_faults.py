@@ -168,9 +168,9 @@ def test_stuck(tmp_path):
 
 
 def test_angle_offset_beyond_the_limit(tmp_path):
-    """2.5 rad off: every reading lies beyond the 1.047 rad limit from the first status on (poses branch)."""
+    """2.5 rad off: every reading lies beyond the 1.047 rad limit from the first status on."""
     mission, log, _ = rehearse(tmp_path, {"at_s": AT_S, "kind": "angle_offset", "node": 3, "value": 2.5})
-    assert_named_fault(log, None, AT_S)
+    assert_named_fault(log, {FaultKind.JOINT_ANGLE_IMPLAUSIBLE}, AT_S)
     assert next(m for m in log.channel("/module_status") if m["t"] >= AT_S + TICK)
 
 
@@ -180,22 +180,22 @@ def test_mocap_frozen(tmp_path):
     truth = [m for m in log.channel("/truth") if m["t"] >= AT_S]
     x0, y0 = truth[0]["cm_x"], truth[0]["cm_y"]
     t_detectable = next(m["t"] for m in truth if math.hypot(m["cm_x"] - x0, m["cm_y"] - y0) > 0.1)
-    assert_named_fault(log, None, AT_S, t_detectable - AT_S + DETECTION_S)
+    assert_named_fault(log, {FaultKind.MOCAP_FROZEN}, AT_S, t_detectable - AT_S + DETECTION_S)
 
 
 def test_mocap_yaw_flip(tmp_path):
     _, log, _ = rehearse(tmp_path, {"at_s": AT_S, "kind": "mocap_yaw_flip"})
-    assert_named_fault(log, None, AT_S)
+    assert_named_fault(log, {FaultKind.MOCAP_IMPLAUSIBLE}, AT_S)
 
 
 def test_mocap_glitch(tmp_path):
-    """One frame 1.5 m off in x and stamped 1.5 s ahead: refused, the run goes on (poses branch)."""
+    """One frame 1.5 m off in x and stamped 1.5 s ahead: refused, the run goes on."""
     _, log, summary = rehearse(tmp_path, {"at_s": AT_S, "kind": "mocap_glitch", "value": 1.5})
     assert_normal_end(log, summary)
 
 
 def test_mocap_new_measurement(tmp_path):
-    """QTM's New mid-run: numbering and time stamps restart, the daemon re-baselines (poses branch)."""
+    """QTM's New mid-run: numbering and time stamps restart, the daemon re-baselines."""
     _, log, summary = rehearse(tmp_path, {"at_s": AT_S, "kind": "mocap_new_measurement"})
     assert_normal_end(log, summary)
     assert any(m["t"] > AT_S + 1.0 and m["valid"] for m in log.channel("/pose"))
@@ -218,9 +218,9 @@ def test_latency_spike_longer_than_the_stop_timeout_stops(tmp_path):
 
 
 def test_bus_off(tmp_path):
-    """The modules' controller bus-off for 1 s (the canbus branch's in-process bus): a named fault."""
+    """Every controller on the in-process bus bus-off for 1 s: a named fault."""
     _, log, _ = rehearse(tmp_path, {"at_s": AT_S, "kind": "bus_off", "value": 1.0})
-    assert_named_fault(log, None, AT_S)
+    assert_named_fault(log, {FaultKind.BUS_OFF}, AT_S)
 
 
 def test_can_burst_longer_than_the_module_timeout_stops(tmp_path):
@@ -264,6 +264,33 @@ def test_a_leak_rehearsed_in_run_with_sim_aborts_within_a_few_status_frames(tmp_
     # sim came up, and within a few status frames of it (sim and daemon clocks differ by the start-up)
     leak = next(f for f in log.channel("/faults") if f["kind"] == FaultKind.LEAK)
     assert leak["node_id"] == 4 and end["t"] - leak["t"] <= 0.1 and t0 < leak["t"]
+
+
+@DAEMON_PROCESSES
+@pytest.mark.parametrize("fault, stop", [
+    ({"kind": "mocap_glitch", "value": 1.5}, StopReason.DURATION_REACHED),  # refused, the run goes on
+    ({"kind": "mocap_frozen"}, StopReason.MOCAP_FAULT),
+    ({"kind": "bus_off", "value": 1.0}, StopReason.MODULE_FAULT),
+], ids=lambda v: v["kind"] if isinstance(v, dict) else "")
+def test_a_fault_rehearsed_in_run_with_sim_ends_as_in_lockstep(tmp_path, fault, stop):
+    """The same list in real time, beside the daemon in one process: each kind ends as documented."""
+    at_s = 4.0
+    data = yaml.safe_load((CONFIG_DIR / "scenarios" / "fig7.yaml").read_text())
+    data["robot"] = str(CONFIG_DIR / "robot" / "mamba.yaml")
+    data["duration_s"] = 9.0
+    data.setdefault("sim", {})["faults"] = [{"at_s": at_s, **fault}]
+    scenario = tmp_path / "fault.yaml"
+    scenario.write_text(yaml.safe_dump(data))
+    runs = tmp_path / "runs"
+    proc = cli("run", "--with-sim", "--config", str(scenario), "--runs-dir", str(runs), "--qtm-port", str(free_port()))
+    _, err = proc.communicate(timeout=120)
+    (run_dir,) = runs.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["stop"]["reason"] == stop, (summary["stop"], err[-2000:])
+    assert proc.returncode == stop.exit_code
+    kind = K(fault["kind"]).reported_as
+    if kind is not None:
+        assert kind in {f["kind"] for f in runlog.load(run_dir).channel("/faults")}
 
 
 def test_sim_on_a_bus_that_cannot_go_bus_off_refuses_at_start_in_one_line(tmp_path, capsys):
