@@ -24,7 +24,7 @@ from mamba_hil.runners.fault_campaign import with_faults
 from mamba_hil.runners.lockstep import field_run
 from mamba_vocabulary import ExitCode, FaultKind, StopReason
 from mamba_vocabulary import SimFaultKind as K
-from run_support import DAEMON_PROCESSES, cli, free_port
+from run_support import DAEMON_PROCESSES, cli, free_port, private_scenario
 from sim_plant.faults import FaultSchedule
 
 DURATION_S = 16.0  # fig7 cut short: the robot swims along the first leg
@@ -243,12 +243,8 @@ def test_can_random_loss_goes_on(tmp_path):
 @DAEMON_PROCESSES
 def test_a_leak_rehearsed_in_run_with_sim_aborts_within_a_few_status_frames(tmp_path):
     at_s = 3.0
-    data = yaml.safe_load((CONFIG_DIR / "scenarios" / "fig7.yaml").read_text())
-    data["robot"] = str(CONFIG_DIR / "robot" / "mamba.yaml")
-    data["duration_s"] = 8.0
-    data.setdefault("sim", {})["faults"] = [{"at_s": at_s, "kind": "leak", "node": 4}]
-    scenario = tmp_path / "leak.yaml"
-    scenario.write_text(yaml.safe_dump(data))
+    # free ports, no QTM discovery: nobody else's zenoh or discovery port is needed (a lab PC may run zenohd)
+    scenario = private_scenario(tmp_path, duration_s=8.0, sim={"faults": [{"at_s": at_s, "kind": "leak", "node": 4}]})
     runs = tmp_path / "runs"
     proc = cli("run", "--with-sim", "--config", str(scenario), "--runs-dir", str(runs), "--qtm-port", str(free_port()))
     out, err = proc.communicate(timeout=120)
@@ -275,12 +271,7 @@ def test_a_leak_rehearsed_in_run_with_sim_aborts_within_a_few_status_frames(tmp_
 def test_a_fault_rehearsed_in_run_with_sim_ends_as_in_lockstep(tmp_path, fault, stop):
     """The same list in real time, beside the daemon in one process: each kind ends as documented."""
     at_s = 4.0
-    data = yaml.safe_load((CONFIG_DIR / "scenarios" / "fig7.yaml").read_text())
-    data["robot"] = str(CONFIG_DIR / "robot" / "mamba.yaml")
-    data["duration_s"] = 9.0
-    data.setdefault("sim", {})["faults"] = [{"at_s": at_s, **fault}]
-    scenario = tmp_path / "fault.yaml"
-    scenario.write_text(yaml.safe_dump(data))
+    scenario = private_scenario(tmp_path, duration_s=9.0, sim={"faults": [{"at_s": at_s, **fault}]})
     runs = tmp_path / "runs"
     proc = cli("run", "--with-sim", "--config", str(scenario), "--runs-dir", str(runs), "--qtm-port", str(free_port()))
     _, err = proc.communicate(timeout=120)
