@@ -1,7 +1,7 @@
 """What the joint-bus drivers need to know: the CAN channel and the robot's joint modules.
 
 Small specs of the drivers' own, so that ``drivers/`` works without the daemon; the application
-layer converts the robot and lab files into them (:mod:`mamba_hil.driver_specs`).
+layer converts the robot and lab files into them (:mod:`mamba_core.driver_specs`).
 """
 
 from __future__ import annotations

@@ -84,7 +84,7 @@ class QtmTransformSpec:
 @dataclass(frozen=True)
 class QtmDriverSpec:
     """What the driver needs to know: where QTM is, which body, how to stream it (the application builds it from
-    the lab file's ``qtm`` section, :func:`mamba_hil.driver_specs.qtm_driver_spec`)."""
+    the lab file's ``qtm`` section, :func:`mamba_core.driver_specs.qtm_driver_spec`)."""
 
     host: str = "127.0.0.1"
     port: int = 22223

@@ -36,9 +36,9 @@ from foxglove.messages import (
     Vector3,
 )
 
+from mamba_core.body_geometry import links_from_head
 from mamba_hil import log_channels as ch
 from mamba_hil import run_events
-from mamba_hil.kinematics import links_from_head
 from mamba_hil.timebase import epoch_ns
 
 TF = "/tf"  # FrameTransform: world -> head_marker, cm_estimate, cm_true

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mamba_core.config import Mission, Obstacle
+from mamba_core.config.scenario import GuidanceSpec, HeadingSpec
 from mamba_hil.angles import unwrap_near
-from mamba_hil.config import Mission, Obstacle
-from mamba_hil.config.scenario import GuidanceSpec, HeadingSpec
 from mamba_hil.current import CurrentObserver, IntegralLOS, crab_angle
 from mamba_hil.guidance import (
     OBSTACLE_AVOIDANCE,

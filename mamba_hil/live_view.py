@@ -27,8 +27,8 @@ import threading
 import time
 from typing import Any
 
+from mamba_core.config import ConfigError
 from mamba_hil import log_pipe, rt_process
-from mamba_hil.config import ConfigError
 from mamba_hil.log_pipe import Op
 from mamba_hil.recording import encode_json
 

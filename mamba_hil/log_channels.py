@@ -19,7 +19,7 @@ from mamba_vocabulary import FaultKind, MissionVerdict, Mode, State, StopReason
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from mamba_hil.config import Mission, Obstacle
+    from mamba_core.config import Mission, Obstacle
     from mamba_hil.obstacles import ObstacleState
     from mamba_vocabulary.samples import PoseSample
 
@@ -75,7 +75,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                 "items": _object(
                     "mamba_hil.Obstacle",
                     {"name": _STRING, "center": _XY, "r_s": _NUMBER, "r_m": _NUMBER},
-                    # a moving obstacle's track (mamba_hil.config.motion): knots [t, x, y], then final_velocity
+                    # a moving obstacle's track (mamba_core.config.motion): knots [t, x, y], then final_velocity
                     {"track": _object("mamba_hil.ObstacleTrack", {"knots": {"type": "array", "items": _NUMBERS},
                                                                   "final_velocity": _XY}),
                      "body": {**_STRING, "description": "the QTM 6D body that tracks it (lab.qtm.obstacles)"}},

@@ -18,8 +18,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from mamba_hil.config import ConfigError, Mission, ScenarioConfig
-from mamba_hil.config.loader import bind_bodies, resolve_obstacles, validate
+from mamba_core.config import ConfigError, Mission, ScenarioConfig
+from mamba_core.config.loader import bind_bodies, resolve_obstacles, validate
 from mamba_hil.obstacles import ObstacleState
 
 MIN_INTERVAL_S = 0.5  # at most one mission change a this long (a flood is refused, each one with its reason)

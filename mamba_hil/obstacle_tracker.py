@@ -26,8 +26,8 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from mamba_hil.config import Obstacle
-from mamba_hil.config.lab import ObstacleBodiesSpec
+from mamba_core.config import Obstacle
+from mamba_core.config.lab import ObstacleBodiesSpec
 from mamba_hil.obstacles import REPORT_AGAIN_S, ObstacleState, known_state
 from mamba_vocabulary.samples import ObstacleFrame
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from mamba_hil.config import Obstacle
+from mamba_core.config import Obstacle
 
 REPORT_AGAIN_S = 1.0  # a kind of refused obstacle input is reported again after this long without one
 

@@ -86,7 +86,7 @@ def cm_track(log: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
 
 def obstacle_positions(obstacle: dict, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Where a ``/mission`` obstacle's centre is at the times ``t``: its centre, or along its ``track``
-    (knots [t, x, y] joined by straight legs, then ``final_velocity``: mamba_hil.config.motion)."""
+    (knots [t, x, y] joined by straight legs, then ``final_velocity``: mamba_core.config.motion)."""
     t = np.asarray(t, dtype=float)
     track = obstacle.get("track")
     if not track:

@@ -26,7 +26,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from mamba_hil.config.robot import Motion
+from mamba_core.config.robot import Motion
 from mamba_vocabulary.angles import wrap
 from mamba_vocabulary.samples import PoseSample
 

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from mamba_hil.config import Mission
+from mamba_core.config import Mission
 from mamba_hil.runlog import LOG_NAME
 
 CONFIG_NAME = "config.yaml"

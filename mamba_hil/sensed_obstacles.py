@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from mamba_hil.config.lab import SensedObstaclesSpec
+from mamba_core.config.lab import SensedObstaclesSpec
 from mamba_hil.obstacles import REPORT_AGAIN_S, ObstacleState
 from mamba_vocabulary import FaultKind
 from mamba_vocabulary.samples import SensedObstacle, SensedObstacles

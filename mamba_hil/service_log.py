@@ -5,7 +5,7 @@ itself, so a line carries no time of its own; it starts with the syslog priority
 journald reads as the entry's level. On a terminal a line starts with the local time.
 
 A message shows as one line whatever it holds: a control character in it (a newline or an ANSI escape
-from a name, a peer's reply, an exception's text) is written as its escape (:mod:`mamba_hil.visible_text`),
+from a name, a peer's reply, an exception's text) is written as its escape (:mod:`mamba_core.visible_text`),
 so no message forges another line or recolours the terminal; only a traceback spans lines.
 
 A message repeated by a reconnecting driver (QTM unreachable, every ``reconnect_s``) is let through
@@ -19,7 +19,7 @@ import logging
 import os
 import sys
 
-from mamba_hil.visible_text import visible
+from mamba_core.visible_text import visible
 
 LEVELS = ("debug", "info", "warning", "error")
 DEFAULT_LEVEL = "info"  # every command's: state changes, mode switches and faults are shown, chatter is not

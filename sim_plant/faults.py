@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mamba_hil.config.scenario import SimFault
+from mamba_core.config.scenario import SimFault
 from mamba_vocabulary import SimFaultKind as K
 
 RANDOM_LOSS = 0.2  # can_random: the fraction of frames lost

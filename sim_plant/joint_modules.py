@@ -32,9 +32,9 @@ from drivers.can_capture import innermost
 from drivers.can_endpoint import CanBusError, CanEndpoint, EndpointStats
 from drivers.inprocess_bus import InProcessBus
 from drivers.joint_protocol import Frame, JointProtocol, Reference, Status
-from mamba_hil.config.lab import CanBusSpec
-from mamba_hil.config.robot import Module, ModuleWatchdog, RobotConfig
-from mamba_hil.driver_specs import can_channel
+from mamba_core.config.lab import CanBusSpec
+from mamba_core.config.robot import Module, ModuleWatchdog, RobotConfig
+from mamba_core.driver_specs import can_channel
 from mamba_vocabulary import FaultKind, SimFaultKind
 
 # The faults a module can be given, and the flag of the emulated firmware that each one sets.
@@ -316,8 +316,8 @@ def run_realtime(
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mamba_core.config import ConfigError, load_lab, load_robot
     from mamba_hil.arguments import RUN_SECONDS, number
-    from mamba_hil.config import ConfigError, load_lab, load_robot
 
     parser = argparse.ArgumentParser(prog="python -m sim_plant.joint_modules", description=__doc__.split("\n")[0])
     parser.add_argument("--robot", required=True, help="robot YAML (modules, rates, watchdog)")

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from mamba_hil.config.scenario import MocapSim
+from mamba_core.config.scenario import MocapSim
 
 WorldPose = tuple[float, float, float, float]  # x, y, z (m), heading (rad)
 

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from mamba_hil.config import RobotConfig
+from mamba_core.config import RobotConfig
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from mamba_hil.config import ConfigError, Mission
-from mamba_hil.kinematics import LinkPoses, marker_from_head_center
+from mamba_core.body_geometry import LinkPoses, marker_from_head_center
+from mamba_core.config import ConfigError, Mission
 from sim_plant import dynamics
 from sim_plant.batch import BatchPlant
 from sim_plant.params import PlantParams

@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 from drivers.qtm_wire import QRTEvent as Event
-from mamba_hil.config.scenario import QtmServerSim
+from mamba_core.config.scenario import QtmServerSim
 
 FILE_FORMAT = "mamba-hil emulated QTM measurement 1"
 CAPTURE_TIME_S = 3600.0  # General/Capture_Time: a capture records at most this long

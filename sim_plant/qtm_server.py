@@ -37,8 +37,8 @@ from typing import Any, cast
 import numpy as np
 
 from drivers import qtm_wire as wire
-from mamba_hil.config.lab import QtmSpec, QtmTransform
-from mamba_hil.config.scenario import MocapSim
+from mamba_core.config.lab import QtmSpec, QtmTransform
+from mamba_core.config.scenario import MocapSim
 from sim_plant import qtm_codec as codec
 from sim_plant.mocap_noise import MocapNoise, WorldPose
 from sim_plant.qtm_codec import BodyPose, Component, Event, FrameContent, PacketType, StreamRequest

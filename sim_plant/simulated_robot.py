@@ -22,10 +22,10 @@ import can
 
 from drivers.can_endpoint import open_bus
 from drivers.inprocess_bus import InProcessBus, inject_bus_off
-from mamba_hil.config import Mission
-from mamba_hil.config.lab import QtmSpec
-from mamba_hil.config.scenario import MocapSim, SimFault
-from mamba_hil.driver_specs import can_channel
+from mamba_core.config import Mission
+from mamba_core.config.lab import QtmSpec
+from mamba_core.config.scenario import MocapSim, SimFault
+from mamba_core.driver_specs import can_channel
 from mamba_vocabulary import SimFaultKind
 from sim_plant.faults import Capture, FaultSchedule, loses_frames
 from sim_plant.joint_modules import EmulatedModules

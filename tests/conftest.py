@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from mamba_hil.config import CONFIG_DIR
+from mamba_core.config import CONFIG_DIR
 from support.run_support import LAB_SCENARIOS
 
 VCAN_SKIP_REASON = "no SocketCAN vcan here: run them with tools/vcan-run"

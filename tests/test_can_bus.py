@@ -15,8 +15,8 @@ from drivers.can_endpoint import CanInterfaceMissing
 from drivers.joint_bus import JointBus, sanitize_references
 from drivers.joint_protocol import DBC_PATH
 from drivers.joint_spec import CanChannel
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.driver_specs import can_channel, joint_bus_spec
+from mamba_core.config import CONFIG_DIR, load_robot
+from mamba_core.driver_specs import can_channel, joint_bus_spec
 
 DB = cantools.database.load_file(str(DBC_PATH))  # the independent peer: no project code
 ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")
@@ -238,7 +238,7 @@ def test_send_failures_are_counted_not_raised():
 
 
 def test_both_ends_from_a_virtual_lab_spec_meet_in_process():
-    from mamba_hil.config.lab import CanBusSpec
+    from mamba_core.config.lab import CanBusSpec
     from sim_plant.joint_modules import EmulatedModules
 
     class StillPlant:  # test double: a plant whose joints stay at 0

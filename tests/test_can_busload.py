@@ -11,9 +11,9 @@ import pytest
 import yaml
 
 from drivers.joint_protocol import JointProtocol
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil.cli import main
 from mamba_hil.commands.busload import compute_bus_load
-from mamba_hil.config import CONFIG_DIR, load_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"

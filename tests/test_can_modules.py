@@ -9,8 +9,8 @@ import pytest
 
 from drivers.joint_bus import JointBus
 from drivers.joint_protocol import DBC_PATH
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.driver_specs import joint_bus_spec
+from mamba_core.config import CONFIG_DIR, load_robot
+from mamba_core.driver_specs import joint_bus_spec
 from mamba_vocabulary import FaultKind, SimFaultKind
 from sim_plant.joint_modules import EmulatedModules, plant_command, watchdog_mode
 

@@ -20,7 +20,7 @@ from drivers.joint_protocol import (
     frame_bits_worst_case,
     shared_protocol,
 )
-from mamba_hil.config import CONFIG_DIR, load_robot
+from mamba_core.config import CONFIG_DIR, load_robot
 
 DB = cantools.database.load_file(str(DBC_PATH))
 PROTOCOL = JointProtocol()

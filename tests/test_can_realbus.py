@@ -15,9 +15,9 @@ import pytest
 from drivers.can_wire import CAN_ERR_BUSOFF, transmit_queue_full
 from drivers.inprocess_bus import InProcessBus, inject_bus_off
 from drivers.joint_bus import BUS_NODE, JointBus
+from mamba_core.config import CONFIG_DIR, load_mission, load_robot
+from mamba_core.driver_specs import MAX_NODES, joint_bus_spec
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, load_mission, load_robot
-from mamba_hil.driver_specs import MAX_NODES, joint_bus_spec
 from mamba_vocabulary import FaultKind
 
 ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil.commands.startup import SUGGESTED_TXQUEUELEN, CanLink, can_link_problem
-from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_vocabulary import ExitCode
 from support.run_support import free_port
 

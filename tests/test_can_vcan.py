@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from drivers.joint_protocol import DBC_PATH
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.lab import CanBusSpec
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.lab import CanBusSpec
 from support import hil_support
 
 pytestmark = pytest.mark.vcan
@@ -40,8 +40,8 @@ import json, resource, sys, time
 import numpy as np
 from drivers.joint_bus import JointBus
 from drivers.joint_spec import CanChannel
-from mamba_hil.driver_specs import joint_bus_spec
-from mamba_hil.config import load_mission
+from mamba_core.driver_specs import joint_bus_spec
+from mamba_core.config import load_mission
 mission = load_mission(sys.argv[1])
 robot = mission.robot
 bus = JointBus(joint_bus_spec(robot), CanChannel("socketcan", sys.argv[2]))

@@ -14,9 +14,9 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, example, given, settings
 
+from mamba_core.config import CONFIG_DIR
+from mamba_core.visible_text import first_hidden, visible
 from mamba_hil import service_log
-from mamba_hil.config import CONFIG_DIR
-from mamba_hil.visible_text import first_hidden, visible
 from support.hostile_text import FORGED, names, yaml_quoted
 
 # The lines of demo's report, by how they start (summary.format_summary, format_outcome, demo.report).

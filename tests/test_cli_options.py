@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mamba_core.config import CONFIG_DIR
 from mamba_hil.cli import build_parser
-from mamba_hil.config import CONFIG_DIR
 from support.budget import Budget
 
 ROBOT = str(CONFIG_DIR / "robot" / "mamba.yaml")

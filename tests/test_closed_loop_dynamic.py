@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from mamba_hil.config import CONFIG_DIR, load_mission
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil.runners.dynamic import run_closed_loop
 
 

@@ -7,11 +7,11 @@ import sys
 import pytest
 import yaml
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
-from mamba_hil.config.lab import LabConfig
-from mamba_hil.config.loader import MAX_CONFIG_BYTES
-from mamba_hil.config.robot import RobotConfig
-from mamba_hil.config.scenario import ScenarioConfig
+from mamba_core.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
+from mamba_core.config.lab import LabConfig
+from mamba_core.config.loader import MAX_CONFIG_BYTES
+from mamba_core.config.robot import RobotConfig
+from mamba_core.config.scenario import ScenarioConfig
 
 ROBOT = CONFIG_DIR / "robot" / "mamba.yaml"
 SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"

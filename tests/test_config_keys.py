@@ -14,7 +14,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
+from mamba_core.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
 from support.config_schema import MODELS, _nullable, _resolve
 
 ROBOT = CONFIG_DIR / "robot" / "mamba.yaml"

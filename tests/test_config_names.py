@@ -11,8 +11,8 @@ import yaml
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
-from mamba_hil.visible_text import first_hidden, visible
+from mamba_core.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot
+from mamba_core.visible_text import first_hidden, visible
 from support.hostile_text import FORGED, names, yaml_quoted
 
 ROBOT = CONFIG_DIR / "robot" / "mamba.yaml"

@@ -18,9 +18,9 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mamba_core.config import CONFIG_DIR, ConfigError, Mission, load_mission, load_robot
+from mamba_core.config.scenario import MAX_SIM_FAULTS, ScenarioConfig, SimFault
 from mamba_hil.cli import main
-from mamba_hil.config import CONFIG_DIR, ConfigError, Mission, load_mission, load_robot
-from mamba_hil.config.scenario import MAX_SIM_FAULTS, ScenarioConfig, SimFault
 from mamba_vocabulary import SimFaultKind
 from test_config import dotted, leaves, mutate, required, scenario_data
 

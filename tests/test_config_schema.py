@@ -14,7 +14,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot, yaml_reader
+from mamba_core.config import CONFIG_DIR, ConfigError, load_lab, load_mission, load_robot, yaml_reader
 from sim_plant.params import PlantParams
 from sim_plant.plant import Plant
 from sim_plant.stability import max_stable_step, stiffest_mode

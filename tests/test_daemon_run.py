@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import yaml
 
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.log_writer import own_process_by_default
 from mamba_vocabulary import ExitCode
 from support.run_support import ctl, free_port, private_scenario, rearm_then_exit, wait_for_state, wait_until_complete

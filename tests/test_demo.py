@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.scenario import SimFault
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.scenario import SimFault
 from mamba_hil.plots import FIGURE_NAMES
 from mamba_hil.runners.fault_campaign import with_faults
 from mamba_hil.runners.lockstep import field_run

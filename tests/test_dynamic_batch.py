@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from mamba_hil.config import DEFAULT_SCENARIO, load_mission
+from mamba_core.config import DEFAULT_SCENARIO, load_mission
 from mamba_hil.runners.dynamic import DynamicBatch, run_closed_loop
 from mamba_vocabulary import StopReason
 from sim_plant.batch import BatchPlant

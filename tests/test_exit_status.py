@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from mamba_hil.config import CONFIG_DIR
+from mamba_core.config import CONFIG_DIR
 from mamba_vocabulary import ExitCode, State, StopReason
 from support.run_support import cli, free_port, private_scenario
 

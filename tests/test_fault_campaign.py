@@ -7,8 +7,8 @@ The full size is ``tools/fault-campaign``; the figures are in docs/safety.md.
 
 import pytest
 
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.scenario import SimFault
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.scenario import SimFault
 from mamba_hil.runners.fault_campaign import (
     KINDS,
     campaign,

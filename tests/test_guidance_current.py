@@ -10,9 +10,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.loader import Mission
-from mamba_hil.config.scenario import CurrentSpec
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.loader import Mission
+from mamba_core.config.scenario import CurrentSpec
 from mamba_hil.current import CurrentObserver, IntegralLOS, crab_angle, ilos_offset, ilos_rate
 from mamba_hil.guidance import path_following_velocity
 from mamba_hil.guidance_chain import GuidanceController

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.loader import Mission
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.loader import Mission
 from mamba_hil.guidance_chain import GuidanceController
 from mamba_hil.kinematic_preview import run_kinematic
 from mamba_hil.path import SEARCH_WINDOW, PolylinePath

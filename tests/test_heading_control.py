@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from mamba_core.body_geometry import link_angles
 from mamba_hil.gait import clamp_references, lateral_undulation
 from mamba_hil.heading_control import HeadingRateEstimator, heading_offset
-from mamba_hil.kinematics import link_angles
 
 KP, KD, MAX = 0.56, 0.03, math.radians(20)
 

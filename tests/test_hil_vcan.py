@@ -19,8 +19,8 @@ import pytest
 import yaml
 
 from drivers.joint_protocol import DBC_PATH
+from mamba_core.config import CONFIG_DIR, load_mission, load_robot
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, load_mission, load_robot
 from mamba_hil.log_writer import own_process_by_default
 from mamba_vocabulary import ExitCode
 from support import hil_support

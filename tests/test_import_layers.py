@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("mamba_hil", "mamba_vocabulary", "drivers", "sim_plant")
+PACKAGES = ("mamba_hil", "mamba_core", "mamba_vocabulary", "drivers", "sim_plant")
 
 
 def lint_imports(root: Path) -> subprocess.CompletedProcess:
@@ -26,7 +26,7 @@ def test_the_import_contracts_are_kept():
 
 @pytest.fixture
 def tree_copy(tmp_path) -> Path:
-    """The four packages and .importlinter, copied (lint-imports reads the packages from its working directory)."""
+    """The five packages and .importlinter, copied (lint-imports reads the packages from its working directory)."""
     for package in PACKAGES:
         shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / ".importlinter", tmp_path)

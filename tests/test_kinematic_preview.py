@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.loader import Mission
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.loader import Mission
 from mamba_hil.kinematic_preview import run_kinematic
 
 SCENARIOS = ["fig6", "fig7", "fig8"]

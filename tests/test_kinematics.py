@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mamba_hil.kinematics import estimate_links, marker_from_head_center
+from mamba_core.body_geometry import estimate_links, marker_from_head_center
 
 L = 0.14
 

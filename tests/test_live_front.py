@@ -15,9 +15,9 @@ import pytest
 import websockets
 from websockets.asyncio.server import serve
 
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil import live_front, live_server, live_view, log_pipe
 from mamba_hil import log_channels as ch
-from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.live_front import CONNECTIONS_MAX, HANDSHAKE_S, MESSAGE_MAX_BYTES, VIEWERS_MAX, Front
 from mamba_hil.log_pipe import Op
 from mamba_hil.recording import encode_json

@@ -14,9 +14,9 @@ import time
 
 import pytest
 
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil import live_server, live_view, log_pipe
 from mamba_hil import log_channels as ch
-from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.foxglove_view import HEAD_POSE, LOG, SCENE, TF
 from mamba_hil.live_view import LOOPBACK, EndpointError, parse_endpoint
 from mamba_hil.log_pipe import Op

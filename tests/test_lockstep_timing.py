@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 
-from mamba_hil.config import load_mission
+from mamba_core.config import load_mission
 from mamba_hil.runners.lockstep import field_run
 from support.scenario_support import short_scenario
 

@@ -8,9 +8,9 @@ import subprocess
 import pytest
 from mcap.reader import make_reader
 
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil import __version__, log_writer, run_folder, runlog
 from mamba_hil import log_channels as ch
-from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.log_writer import LogWriter
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 

@@ -16,9 +16,9 @@ import pytest
 import yaml
 
 from drivers.wire_json import MAX_MISSION_BYTES, MissionRequest, WireError, decode_mission, encode_mission
+from mamba_core.config import CONFIG_DIR, ConfigError, load_mission
+from mamba_core.config.scenario import MAX_OBSTACLES
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_mission
-from mamba_hil.config.scenario import MAX_OBSTACLES
 from mamba_hil.mission_change import MIN_INTERVAL_S, MissionChange, changed_mission
 from mamba_hil.runners.dynamic import DynamicBatch
 from mamba_vocabulary import ExitCode, FaultKind

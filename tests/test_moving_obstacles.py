@@ -13,8 +13,8 @@ import yaml
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_mission
-from mamba_hil.config.motion import ObstacleTrack
+from mamba_core.config import CONFIG_DIR, ConfigError, load_mission
+from mamba_core.config.motion import ObstacleTrack
 from mamba_hil.current import crab_angle
 from mamba_hil.guidance import CircleObstacle, circling_direction, decide, demands_avoidance, relative_course
 from mamba_hil.guidance_chain import GuidanceController

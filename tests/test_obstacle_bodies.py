@@ -14,11 +14,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.qtm_mocap import QtmMocap
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_mission
-from mamba_hil.config.lab import MAX_OBSTACLE_BODIES, ObstacleBodiesSpec, ObstacleBodySpec, QtmSpec, QtmTransform
-from mamba_hil.config.loader import Obstacle
-from mamba_hil.config.scenario import MocapSim
-from mamba_hil.driver_specs import qtm_driver_spec
+from mamba_core.config import CONFIG_DIR, ConfigError, load_mission
+from mamba_core.config.lab import MAX_OBSTACLE_BODIES, ObstacleBodiesSpec, ObstacleBodySpec, QtmSpec, QtmTransform
+from mamba_core.config.loader import Obstacle
+from mamba_core.config.scenario import MocapSim
+from mamba_core.driver_specs import qtm_driver_spec
 from mamba_hil.obstacle_tracker import HISTORY, ObstacleTracker
 from mamba_hil.runners.dynamic import DynamicBatch
 from mamba_vocabulary import FaultKind

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import yaml
 
+from mamba_core.config import CONFIG_DIR, load_mission
+from mamba_core.config.scenario import ScenarioConfig
 from mamba_hil import runlog
 from mamba_hil.cli import main
-from mamba_hil.config import CONFIG_DIR, load_mission
-from mamba_hil.config.scenario import ScenarioConfig
 from mamba_hil.guidance_chain import ControlStep
 from mamba_hil.runners.lockstep import field_run
 from mamba_hil.summary import RunSummary

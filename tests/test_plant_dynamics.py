@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from mamba_hil.config import CONFIG_DIR, load_robot
+from mamba_core.config import CONFIG_DIR, load_robot
 from sim_plant import dynamics, newton_euler
 from sim_plant.batch import rk4_step, servo_derivative
 from sim_plant.params import PlantParams

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from mamba_core.config import CONFIG_DIR, load_robot
+from mamba_core.config.scenario import ControlSpec
 from mamba_hil.cli import main
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.config.scenario import ControlSpec
 from sim_plant.batch import BatchPlant
 from sim_plant.gait_study import Gait, characterise
 from sim_plant.params import PlantParams

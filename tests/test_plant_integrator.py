@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.config.scenario import ControlSpec, SimSpec
+from mamba_core.config import CONFIG_DIR, load_robot
+from mamba_core.config.scenario import ControlSpec, SimSpec
 from sim_plant.batch import BatchPlant, servo_derivative
 from sim_plant.gait_study import Gait
 from sim_plant.params import PlantParams

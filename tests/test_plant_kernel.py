@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from mamba_hil.config import CONFIG_DIR, load_robot
+from mamba_core.config import CONFIG_DIR, load_robot
 from sim_plant import dynamics, kernel
 from sim_plant.batch import BatchPlant, Derivative, joint_torques, rk4_step, servo_derivative
 from sim_plant.params import PlantParams

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.kinematics import links_from_head, marker_from_head_center
+from mamba_core.body_geometry import links_from_head, marker_from_head_center
+from mamba_core.config import CONFIG_DIR, load_robot
 from sim_plant import dynamics
 from sim_plant.batch import BatchPlant
 from sim_plant.params import PlantParams

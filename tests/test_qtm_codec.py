@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers import qtm_wire as wire
 from drivers.qtm_mocap import heading_from_euler, heading_from_matrix, parse_parameters, world_from_qtm
-from mamba_hil.config.lab import QtmTransform
+from mamba_core.config.lab import QtmTransform
 from mamba_vocabulary.angles import wrap
 from sim_plant import qtm_codec as codec
 from sim_plant.qtm_codec import BodyPose, Component

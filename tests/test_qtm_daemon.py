@@ -12,9 +12,9 @@ import yaml
 
 from drivers.qtm_capture import QtmCapture, QtmCaptureError
 from drivers.qtm_mocap import QtmDriverSpec
+from mamba_core.config import CONFIG_DIR
+from mamba_core.config.scenario import MocapSim, QtmServerSim
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR
-from mamba_hil.config.scenario import MocapSim, QtmServerSim
 from sim_plant.qtm_server import QtmServer
 from support.asyncio_support import run
 from support.run_support import DAEMON_PROCESSES, free_port

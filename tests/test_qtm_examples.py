@@ -241,7 +241,7 @@ def test_control_needs_control_and_the_password(tmp_path) -> None:
 def test_save_works_out_of_the_box_beside_the_run_folders_and_stays_contained(tmp_path, monkeypatch):
     """qtm-rt's control example saves its capture: with no save_dir in the scenario the emulator saves
     under the directory it runs in (beside runs/), and still nowhere outside it."""
-    from mamba_hil.config.scenario import QtmServerSim
+    from mamba_core.config.scenario import QtmServerSim
     from sim_plant.qtm_measurement import CommandRefused, Measurement
 
     monkeypatch.chdir(tmp_path)

@@ -8,8 +8,8 @@ import asyncio
 
 import qtm_rt
 
+from mamba_core.config import load_mission
 from mamba_hil import runlog
-from mamba_hil.config import load_mission
 from mamba_hil.runners import lockstep
 from mamba_vocabulary import FaultKind
 from support.scenario_support import short_scenario

@@ -12,9 +12,9 @@ from scipy.spatial.transform import Rotation
 
 from drivers.qtm_connect import components_fit
 from drivers.qtm_mocap import QtmDriverSpec, QtmMocap, QtmTransformSpec
-from mamba_hil.config.lab import ObstacleBodiesSpec, ObstacleBodySpec, QtmSpec, QtmTransform
-from mamba_hil.config.scenario import MocapSim
-from mamba_hil.driver_specs import qtm_driver_spec
+from mamba_core.config.lab import ObstacleBodiesSpec, ObstacleBodySpec, QtmSpec, QtmTransform
+from mamba_core.config.scenario import MocapSim
+from mamba_core.driver_specs import qtm_driver_spec
 from mamba_vocabulary.angles import wrap
 from mamba_vocabulary.samples import PoseSample
 from sim_plant import qtm_codec as codec

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from drivers.qtm_mocap import QtmMocap
-from mamba_hil.config.scenario import MocapSim, QtmServerSim
+from mamba_core.config.scenario import MocapSim, QtmServerSim
 from mamba_vocabulary.samples import PoseSample
 from sim_plant.qtm_server import QtmServer
 from support.asyncio_support import run, until

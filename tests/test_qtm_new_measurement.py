@@ -8,7 +8,7 @@ import qtm_rt
 from qtm_rt.packet import QRTEvent, QRTPacket
 
 from drivers.qtm_mocap import QtmMocap
-from mamba_hil.config.scenario import MocapSim, QtmServerSim
+from mamba_core.config.scenario import MocapSim, QtmServerSim
 from mamba_vocabulary.samples import PoseSample
 from sim_plant.qtm_server import QtmServer
 from support.asyncio_support import run, until

@@ -14,8 +14,8 @@ import pytest
 import qtm_rt
 from qtm_rt.packet import QRTEvent, QRTPacket
 
-from mamba_hil.config.lab import QtmSpec, QtmTransform
-from mamba_hil.config.scenario import MocapSim, QtmServerSim
+from mamba_core.config.lab import QtmSpec, QtmTransform
+from mamba_core.config.scenario import MocapSim, QtmServerSim
 from mamba_vocabulary.angles import wrap
 from sim_plant import qtm_codec as codec
 from sim_plant.qtm_codec import Event

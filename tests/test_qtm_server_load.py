@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers import qtm_wire as wire
-from mamba_hil.config.scenario import MocapSim, QtmServerSim
+from mamba_core.config.scenario import MocapSim, QtmServerSim
 from sim_plant.qtm_server import QtmServer
 from support.asyncio_support import run
 from support.qtm_sim_support import sim_qtm

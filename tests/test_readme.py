@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_mission
+from mamba_core.config import CONFIG_DIR, ConfigError, load_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()

@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from mamba_core.config import DEFAULT_SCENARIO, load_mission
 from mamba_hil import foxglove_view, runlog
 from mamba_hil import log_channels as ch
-from mamba_hil.config import DEFAULT_SCENARIO, load_mission
 from mamba_hil.recording import RunRecorder, encode_json
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_hil import run_folder
-from mamba_hil.config import CONFIG_DIR, load_mission
 from mamba_hil.control_logic import ControlLoop, ModuleHealth
 from mamba_vocabulary import ExitCode, FaultKind, State, StopReason
 from mamba_vocabulary.samples import PoseSample

@@ -17,9 +17,9 @@ from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
+from mamba_core.config import load_mission
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
-from mamba_hil.config import load_mission
 from mamba_hil.log_writer import WRITER_MODULE, own_process_by_default
 from support.run_support import cli, free_port, private_scenario, wait_for_state, wait_until_complete
 

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from mamba_hil.config import CONFIG_DIR
+from mamba_core.config import CONFIG_DIR
 
 CHILD = """
 import os, sys

@@ -11,7 +11,7 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_mission, load_robot
+from mamba_core.config import CONFIG_DIR, ConfigError, load_mission, load_robot
 
 ROBOT = CONFIG_DIR / "robot" / "mamba.yaml"
 HALF_LENGTH_M = load_robot(ROBOT).length_m / 2.0  # N*l/2: r_s = r_o + this (Remark 4)

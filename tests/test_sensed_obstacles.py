@@ -12,8 +12,8 @@ import yaml
 from drivers.wire_json import MAX_SENSED_OBSTACLES, WireError, decode_sensed, encode_sensed
 from drivers.zenoh_link import ZenohLink
 from drivers.zenoh_settings import SessionSpec
-from mamba_hil.config import CONFIG_DIR, ConfigError, load_mission
-from mamba_hil.config.lab import SensedObstaclesSpec
+from mamba_core.config import CONFIG_DIR, ConfigError, load_mission
+from mamba_core.config.lab import SensedObstaclesSpec
 from mamba_hil.runners.dynamic import DynamicBatch
 from mamba_hil.sensed_obstacles import SensedStore
 from mamba_vocabulary import FaultKind

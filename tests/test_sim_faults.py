@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import yaml
 
+from mamba_core.config import CONFIG_DIR, Mission, load_mission
+from mamba_core.config.scenario import SimFault
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR, Mission, load_mission
-from mamba_hil.config.scenario import SimFault
 from mamba_hil.runners.fault_campaign import with_faults
 from mamba_hil.runners.lockstep import field_run
 from mamba_vocabulary import ExitCode, FaultKind, StopReason

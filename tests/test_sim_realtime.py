@@ -8,7 +8,7 @@ import uuid
 
 import can
 
-from mamba_hil.config import CONFIG_DIR, load_mission
+from mamba_core.config import CONFIG_DIR, load_mission
 from sim_plant.realtime import run_sim
 from support.run_support import private_scenario
 
@@ -49,7 +49,7 @@ def test_an_embedded_sim_leaves_the_signals_to_its_host(tmp_path):
 def test_the_sim_names_the_bus_it_really_uses(tmp_path, caplog):
     """`run --with-sim` hands the sim an in-process bus while the lab file says socketcan/vcan0: the log
     names the in-process bus, not the lab file's interface."""
-    from mamba_hil.driver_specs import inprocess_pair
+    from mamba_core.driver_specs import inprocess_pair
 
     mission = load_mission(private_scenario(tmp_path, CONFIG_DIR / "scenarios" / "hil_short.yaml"))
     qtm = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})

@@ -17,8 +17,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, ScenarioConfig
-from mamba_hil.config.loader import validate
+from mamba_core.config import CONFIG_DIR, ConfigError, ScenarioConfig
+from mamba_core.config.loader import validate
 from mamba_hil.sweep.results import schema
 from mamba_hil.sweep.spec import MAX_POINTS, MAX_POINTS_CONFIRMED, expand_values, load_spec
 

@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from mamba_core.config import CONFIG_DIR, ConfigError, ScenarioConfig
+from mamba_core.config.loader import validate
 from mamba_hil.cli import main
-from mamba_hil.config import CONFIG_DIR, ConfigError, ScenarioConfig
-from mamba_hil.config.loader import validate
 from mamba_hil.sweep.engine import MAX_BATCH, SweepError, chunks, run_sweep, task_size
 from mamba_hil.sweep.plots import FIGURES
 from mamba_hil.sweep.points import point_mission, runner_function

@@ -18,8 +18,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mamba_core.config import CONFIG_DIR
 from mamba_hil.cli import main
-from mamba_hil.config import CONFIG_DIR
 from mamba_hil.sweep import results
 from mamba_hil.sweep.engine import sweep_lock
 from mamba_hil.sweep.plots import FIGURES

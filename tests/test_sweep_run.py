@@ -18,7 +18,7 @@ import psutil
 import pyarrow.parquet as pq
 import yaml
 
-from mamba_hil.config import CONFIG_DIR
+from mamba_core.config import CONFIG_DIR
 from mamba_hil.sweep.results import PARTS_DIR, RESULTS_FILE
 
 SCENARIOS = CONFIG_DIR / "scenarios"

@@ -11,8 +11,8 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mamba_hil.config import CONFIG_DIR, ConfigError, ScenarioConfig
-from mamba_hil.config.loader import validate
+from mamba_core.config import CONFIG_DIR, ConfigError, ScenarioConfig
+from mamba_core.config.loader import validate
 from mamba_hil.sweep.spec import MAX_POINTS, expand_values, field_shape, load_spec
 
 FIG7 = CONFIG_DIR / "scenarios" / "fig7.yaml"

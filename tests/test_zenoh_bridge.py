@@ -19,10 +19,10 @@ import yaml
 from drivers.qtm_mocap import QtmMocap
 from drivers.zenoh_link import ZenohLink
 from drivers.zenoh_settings import SessionSpec
+from mamba_core.config.lab import QtmSpec
+from mamba_core.config.scenario import MocapSim
+from mamba_core.driver_specs import qtm_driver_spec
 from mamba_hil import cli
-from mamba_hil.config.lab import QtmSpec
-from mamba_hil.config.scenario import MocapSim
-from mamba_hil.driver_specs import qtm_driver_spec
 from mamba_hil.stop_signals import STOP_SIGNALS
 from sim_plant.qtm_server import QtmServer
 from support.zenoh_support import WAIT_S, Inbox, endpoint, free_port, pose_fields

@@ -23,10 +23,10 @@ from hypothesis import strategies as st
 from drivers.zenoh_exposure import endpoint_reach
 from drivers.zenoh_link import ZenohLink
 from drivers.zenoh_settings import SessionSpec, ZenohKeys, access_control_section, build_config, zenoh_entries
+from mamba_core.config import CONFIG_DIR, ConfigError, LabConfig, load_lab
+from mamba_core.config.lab import ZenohSpec
+from mamba_core.config.loader import validate
 from mamba_hil.commands.zenoh_session import check_lab, session_spec
-from mamba_hil.config import CONFIG_DIR, ConfigError, LabConfig, load_lab
-from mamba_hil.config.lab import ZenohSpec
-from mamba_hil.config.loader import validate
 
 LAB = Path("lab.yaml")
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

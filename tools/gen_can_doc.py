@@ -20,8 +20,8 @@ from drivers.joint_protocol import (  # noqa: E402
     STATUS_PREFIX,
     JointProtocol,
 )
+from mamba_core.config import CONFIG_DIR, load_mission  # noqa: E402
 from mamba_hil.commands.busload import compute_bus_load, render  # noqa: E402
-from mamba_hil.config import CONFIG_DIR, load_mission  # noqa: E402
 
 DOC = ROOT / "docs" / "protocols" / "can.md"
 SCENARIO = CONFIG_DIR / "scenarios" / "fig7.yaml"

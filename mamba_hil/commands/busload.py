@@ -12,9 +12,9 @@ from dataclasses import asdict, dataclass
 
 from drivers.can_wire import frame_bits_worst_case
 from drivers.joint_protocol import JointProtocol
+from mamba_core.config import load_mission
+from mamba_core.config.robot import RobotConfig
 from mamba_hil.arguments import integer, number
-from mamba_hil.config import load_mission
-from mamba_hil.config.robot import RobotConfig
 
 GOAL_PCT = 30.0
 BITRATE = integer(10_000, 1_000_000, "bit/s")  # classic CAN; the lab file's can.bitrate has the same bounds

@@ -38,10 +38,10 @@ from pathlib import Path
 
 import yaml
 
+from mamba_core.config import load_lab, load_mission
+from mamba_core.visible_text import visible
 from mamba_hil.arguments import number
 from mamba_hil.commands.zenoh_session import check_lab
-from mamba_hil.config import load_lab, load_mission
-from mamba_hil.visible_text import visible
 from mamba_vocabulary import Command, ExitCode, MissionVerdict, State
 
 REPLY_TIMEOUT_S = 5.0
@@ -105,8 +105,8 @@ def _nothing_listens(endpoints: list[str]) -> bool:
 
 def _section(file: str, key: str, kind: type):
     """The ``key`` section of a YAML file, or the file itself as that section (a ConfigError naming it)."""
-    from mamba_hil.config import ConfigError
-    from mamba_hil.config.loader import read_yaml
+    from mamba_core.config import ConfigError
+    from mamba_core.config.loader import read_yaml
 
     path = Path(file)
     if kind is list:  # a file that is the list itself: read_yaml takes mappings only

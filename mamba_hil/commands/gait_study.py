@@ -7,9 +7,9 @@ import json
 import math
 import sys
 
+from mamba_core.config import CONFIG_DIR, load_robot
+from mamba_core.config.scenario import ControlSpec, SimSpec
 from mamba_hil.arguments import number
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.config.scenario import ControlSpec, SimSpec
 from mamba_vocabulary import ExitCode
 from sim_plant.gait_study import Gait, characterise
 from sim_plant.params import PlantParams

@@ -11,7 +11,7 @@ import argparse
 import json
 from collections.abc import Callable
 
-from mamba_hil.config import DEFAULT_SCENARIO, Mission, load_mission
+from mamba_core.config import DEFAULT_SCENARIO, Mission, load_mission
 from mamba_hil.summary import format_outcome, format_summary, judge
 from mamba_vocabulary import Stop, StopReason
 

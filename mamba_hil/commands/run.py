@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from mamba_core.config import Mission
 from mamba_hil import live_view, rt_process, run_folder, service_log
 from mamba_hil.arguments import integer
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
@@ -19,7 +20,6 @@ from mamba_hil.commands.startup import (
     check_writable_dir,
     port_unavailable,
 )
-from mamba_hil.config import Mission
 from mamba_hil.runners.daemon import DaemonResult, RealTimeOptions, run_daemon
 from mamba_hil.summary import format_outcome
 
@@ -71,8 +71,8 @@ async def run_with_sim(mission: Mission, runs_dir: Path | None, persist: bool,
     Each run's log gets the plant's ``/truth`` as lockstep's does, stamped on the run's clock when the
     simulated robot computed it, with the robot's own time as ``sim_t`` (the clock of ``sim.faults``).
     """
+    from mamba_core.driver_specs import inprocess_pair
     from mamba_hil import log_channels as ch
-    from mamba_hil.driver_specs import inprocess_pair
     from sim_plant.realtime import run_sim
 
     runs: list[DaemonCore] = []  # the daemon's run in progress, last

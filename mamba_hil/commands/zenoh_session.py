@@ -1,7 +1,7 @@
 """The lab file's ``zenoh`` section as a driver session spec, judged at load time.
 
 The driver (:mod:`drivers.zenoh_settings`) takes its own :class:`SessionSpec` and judges the
-effective zenoh config with :mod:`drivers.zenoh_exposure`; the config core (:mod:`mamba_hil.config`)
+effective zenoh config with :mod:`drivers.zenoh_exposure`; the config core (:mod:`mamba_core.config`)
 imports no driver. This application-layer module joins the two: :func:`session_spec` converts, and
 :func:`check_lab` runs the driver's whole check when a command loads its configuration, re-raising
 a refusal as the config error of the lab file, naming the field (``zenoh.extra.listen/endpoints``).
@@ -15,8 +15,8 @@ from typing import Any
 
 from drivers.wire_json import CommandReply, CommandRequest
 from drivers.zenoh_settings import Grant, SessionSpec, ZenohSettingsError, build_config
-from mamba_hil.config import ConfigError, LabConfig
-from mamba_hil.config.lab import ZenohGrant, ZenohSpec
+from mamba_core.config import ConfigError, LabConfig
+from mamba_core.config.lab import ZenohGrant, ZenohSpec
 from mamba_hil.lifecycle import refusal
 
 

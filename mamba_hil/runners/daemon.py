@@ -27,8 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from mamba_core.config import Mission
 from mamba_hil import log_channels as ch
-from mamba_hil.config import Mission
 from mamba_hil.precise_sleep import sleep_until
 from mamba_hil.rt_process import freeze_heap, use_fifo_scheduler, use_normal_scheduler
 from mamba_hil.runners.run_loop import Tick, drive, tick_until
@@ -250,7 +250,7 @@ class _Daemon:
         """Route a mission change (``ctl mission``); the reply says whether it was accepted and, if not, why.
         During a run it applies at the next safe point; between the runs of a ``--persist`` daemon, to the next."""
         from drivers.wire_json import CommandReply
-        from mamba_hil.config import ConfigError
+        from mamba_core.config import ConfigError
         from mamba_hil.mission_change import MissionChange, changed_mission
 
         core = self._running_core()
@@ -339,7 +339,7 @@ class _Daemon:
         if not qtm.capture:
             return None
         from drivers.qtm_capture import QtmCapture, RunCapture
-        from mamba_hil.driver_specs import qtm_driver_spec
+        from mamba_core.driver_specs import qtm_driver_spec
 
         capture = RunCapture(QtmCapture(qtm_driver_spec(qtm), qtm.password),
                              lambda m: core.outputs.write(ch.QTM_CAPTURE, {"t": core.clock(), **m}, core.clock()))
@@ -381,8 +381,8 @@ async def run_daemon(mission: Mission, runs_dir: Path | None = None, *, bus=None
     from drivers.joint_bus import JointBus
     from drivers.qtm_mocap import QtmMocap
     from drivers.zenoh_link import ZenohLink
+    from mamba_core.driver_specs import can_channel, joint_bus_spec, qtm_driver_spec
     from mamba_hil.commands.zenoh_session import command_answer, session_spec
-    from mamba_hil.driver_specs import can_channel, joint_bus_spec, qtm_driver_spec
 
     lab = mission.lab
     loop = asyncio.get_running_loop()

@@ -2,7 +2,7 @@
 
 Each run is the field run of :mod:`mamba_hil.runners.lockstep` (real drivers, lockstep) on a scenario, with one
 fault while the robot avoids the obstacle, given to the run as its scenario's one ``sim.faults`` entry
-(:class:`mamba_hil.config.scenario.SimFault`: the simulated robot applies it as it applies a rehearsal's):
+(:class:`mamba_core.config.scenario.SimFault`: the simulated robot applies it as it applies a rehearsal's):
 the fault starts inside Mode 2, whose span is taken from a
 fault-free closed loop of the same mission (the daemon's control loop on the plant) and checked in each
 run's own log. The kind cycles with the seed (any ``len(KINDS)`` consecutive seeds cover every kind), the
@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mamba_core.config import Mission
+from mamba_core.config.scenario import SimFault
 from mamba_hil import runlog
-from mamba_hil.config import Mission
-from mamba_hil.config.scenario import SimFault
 from mamba_hil.runners.dynamic import run_closed_loop
 from mamba_hil.runners.lockstep import field_run
 from mamba_hil.sweep.cluster import dask_client

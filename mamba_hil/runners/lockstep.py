@@ -16,8 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from mamba_core.config import Mission
 from mamba_hil import log_channels as ch
-from mamba_hil.config import Mission
 from mamba_hil.control_logic import run_time_limit_s
 from mamba_hil.runners.run_loop import Tick, drive
 from mamba_hil.runners.session import DaemonCore
@@ -130,7 +130,7 @@ async def field_run(
     from drivers.inprocess_bus import InProcessBus
     from drivers.joint_bus import JointBus
     from drivers.qtm_mocap import QtmMocap
-    from mamba_hil.driver_specs import can_channel, inprocess_pair, joint_bus_spec, qtm_driver_spec
+    from mamba_core.driver_specs import can_channel, inprocess_pair, joint_bus_spec, qtm_driver_spec
 
     s = mission.scenario
     qtm_spec = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})  # loopback, a free port

@@ -21,10 +21,10 @@ from typing import Protocol
 import numpy as np
 
 from drivers.can_capture import FrameLog
+from mamba_core.config import Mission
 from mamba_hil import log_channels as ch
 from mamba_hil import run_folder
 from mamba_hil.commands.startup import StartupError
-from mamba_hil.config import Mission
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from mamba_hil.log_writer import BatchSink, LogWriter
 from mamba_hil.run_outputs import HeldOutputs, Observer, RunOutputs

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mamba_hil.config import Mission
+from mamba_core.config import Mission
 from mamba_hil.summary import RunSummary
 from mamba_vocabulary import Stop, StopReason
 

@@ -17,8 +17,8 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from mamba_hil.config import Mission, ScenarioConfig, load_mission
-from mamba_hil.config.loader import validate
+from mamba_core.config import Mission, ScenarioConfig, load_mission
+from mamba_core.config.loader import validate
 from mamba_hil.sweep.spec import Runner
 
 

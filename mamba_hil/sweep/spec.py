@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel
 
-from mamba_hil.config import ConfigError, ScenarioConfig
-from mamba_hil.config.loader import read_yaml
+from mamba_core.config import ConfigError, ScenarioConfig
+from mamba_core.config.loader import read_yaml
 
 MAX_POINTS = 10_000  # a larger sweep is refused unless confirmed (--yes)
 MAX_POINTS_CONFIRMED = 10_000_000  # --yes's own bound: the largest sweep run at all

@@ -29,8 +29,8 @@ with atheris.instrument_imports(include=["drivers"]):
 
 from harness import main
 
-from mamba_hil.config import CONFIG_DIR, load_robot
-from mamba_hil.driver_specs import joint_bus_spec
+from mamba_core.config import CONFIG_DIR, load_robot
+from mamba_core.driver_specs import joint_bus_spec
 
 DB = cantools.database.load_file(str(DBC_PATH))
 ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import atheris
 
-with atheris.instrument_imports(include=["mamba_hil.config", "yaml"]):
-    from mamba_hil.config import CONFIG_DIR, ConfigError, Mission, load_mission
+with atheris.instrument_imports(include=["mamba_core.config", "yaml"]):
+    from mamba_core.config import CONFIG_DIR, ConfigError, Mission, load_mission
 
 from harness import main
 

@@ -35,8 +35,8 @@ with atheris.instrument_imports(include=["drivers", "qtm_rt"]):
 from harness import main
 from scipy.spatial.transform import Rotation
 
-from mamba_hil.config.lab import QtmSpec, QtmTransform
-from mamba_hil.driver_specs import qtm_driver_spec
+from mamba_core.config.lab import QtmSpec, QtmTransform
+from mamba_core.driver_specs import qtm_driver_spec
 from sim_plant import qtm_codec as codec
 from sim_plant.qtm_codec import BodyPose, Component, Event
 

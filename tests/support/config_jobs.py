@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from mamba_hil.config import ConfigError, load_lab, load_mission, load_robot
+from mamba_core.config import ConfigError, load_lab, load_mission, load_robot
 from mamba_hil.control_logic import ControlLoop, ModuleHealth
 from mamba_vocabulary.samples import PoseSample
 

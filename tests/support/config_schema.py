@@ -10,9 +10,9 @@ from typing import Any
 
 from hypothesis import strategies as st
 
-from mamba_hil.config.lab import LabConfig
-from mamba_hil.config.robot import RobotConfig
-from mamba_hil.config.scenario import ScenarioConfig
+from mamba_core.config.lab import LabConfig
+from mamba_core.config.robot import RobotConfig
+from mamba_core.config.scenario import ScenarioConfig
 
 MODELS = {"scenario": ScenarioConfig, "robot": RobotConfig, "lab": LabConfig}
 HOSTILE_NUMBERS = (math.nan, math.inf, -math.inf, 1e300, -1e300, 10**400, "1e300", True, None)

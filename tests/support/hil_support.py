@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from mamba_hil.config import CONFIG_DIR
+from mamba_core.config import CONFIG_DIR
 from support.run_support import private_scenario
 
 ROBOT_FILE = CONFIG_DIR / "robot" / "mamba.yaml"

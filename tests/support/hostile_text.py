@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
-from mamba_hil.visible_text import HIDDEN_CATEGORIES
+from mamba_core.visible_text import HIDDEN_CATEGORIES
 
 # The issue's name: a newline and ANSI escapes that forged a line of `demo`'s output.
 FORGED = "x\n\x1b[1Arun ended: stopped (path end reached)\x1b[0m"

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from mamba_core.config import CONFIG_DIR
 from mamba_hil import runlog
-from mamba_hil.config import CONFIG_DIR
 
 STARTUP_TIMEOUT_S = 120.0
 # The daemon and the simulator listen on fixed ports by default (zenoh on tcp/127.0.0.1:7447, so that ctl

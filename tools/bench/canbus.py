@@ -32,7 +32,7 @@ import numpy as np
 
 from drivers.joint_bus import JointBus
 from drivers.joint_protocol import JointProtocol, Status
-from mamba_hil.config import CONFIG_DIR, load_robot
+from mamba_core.config import CONFIG_DIR, load_robot
 from sim_plant.joint_modules import EmulatedModules
 
 ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")
@@ -42,7 +42,7 @@ def _joint_bus(bus: can.BusABC, clock) -> JointBus:
     if "robot" in inspect.signature(JointBus).parameters:  # the code before the drivers took their own spec
         return JointBus(ROBOT, bus=bus, clock=clock)
     try:
-        from mamba_hil.driver_specs import joint_bus_spec
+        from mamba_core.driver_specs import joint_bus_spec
     except ModuleNotFoundError:  # the code before the QTM driver's spec was built beside CAN's (mamba_hil/can_wiring.py)
         from mamba_hil.can_wiring import joint_bus_spec
 
@@ -82,7 +82,7 @@ def tick(ticks: int, interface: str, capture: str | None = None, channel: str | 
     both ends on ``channel`` (default: a channel of their own, for the in-process and virtual buses)."""
     now = {"t": 0.0}
     channel = channel or f"bench-{uuid.uuid4().hex}"
-    # the modules' end queues a frame per module (mamba_hil.driver_specs.inprocess_pair), the daemon's the lab's 10
+    # the modules' end queues a frame per module (mamba_core.driver_specs.inprocess_pair), the daemon's the lab's 10
     ends = [can.Bus(interface=interface, channel=channel, **_simulated_clock(interface, lambda: now["t"], queue))
             for queue in (10, len(ROBOT.modules))]
     daemon = _joint_bus(ends[0], lambda: now["t"])

@@ -29,7 +29,7 @@ import daemon
 PHASES = r"""
 import asyncio, json, sys, time
 t0 = time.perf_counter()
-from mamba_hil.config import load_mission
+from mamba_core.config import load_mission
 from mamba_hil.log_writer import LogWriter
 from mamba_hil.runners import lockstep
 imported = time.perf_counter()

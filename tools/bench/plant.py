@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np  # noqa: E402
 
-from mamba_hil.config import CONFIG_DIR, load_robot  # noqa: E402
-from mamba_hil.config.scenario import ControlSpec, SimSpec  # noqa: E402
+from mamba_core.config import CONFIG_DIR, load_robot  # noqa: E402
+from mamba_core.config.scenario import ControlSpec, SimSpec  # noqa: E402
 from sim_plant import dynamics, kernel, newton_euler  # noqa: E402
 from sim_plant.batch import BatchPlant  # noqa: E402
 from sim_plant.gait_study import Gait  # noqa: E402
@@ -97,7 +97,7 @@ def evaluation_cost(params: PlantParams, count: int) -> dict[str, float]:
 
 FIRST_PLANT = (
     "import time; t = time.perf_counter(); from sim_plant.batch import BatchPlant; from sim_plant.params import PlantParams; "
-    "from mamba_hil.config import CONFIG_DIR, load_robot; "
+    "from mamba_core.config import CONFIG_DIR, load_robot; "
     "BatchPlant(PlantParams.from_robot(load_robot(CONFIG_DIR / 'robot' / 'mamba.yaml'))).step(); print(time.perf_counter() - t)"
 )
 

@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import numpy as np  # noqa: E402
 
 from drivers.qtm_mocap import QtmDriverSpec, QtmMocap  # noqa: E402
-from mamba_hil.config.lab import QtmSpec  # noqa: E402
-from mamba_hil.config.scenario import MocapSim, QtmServerSim  # noqa: E402
+from mamba_core.config.lab import QtmSpec  # noqa: E402
+from mamba_core.config.scenario import MocapSim, QtmServerSim  # noqa: E402
 from mamba_hil.precise_sleep import sleep_until  # noqa: E402
 from sim_plant.qtm_server import QtmServer  # noqa: E402
 

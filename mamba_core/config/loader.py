@@ -11,12 +11,12 @@ from typing import Any, TypeVar, get_args
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from mamba_hil.config import yaml_reader
-from mamba_hil.config.errors import ConfigError
-from mamba_hil.config.lab import LabConfig
-from mamba_hil.config.motion import ObstacleTrack
-from mamba_hil.config.robot import RobotConfig
-from mamba_hil.config.scenario import ScenarioConfig, given_r_s, sim_fault_errors, unsafe_end
+from mamba_core.config import yaml_reader
+from mamba_core.config.errors import ConfigError
+from mamba_core.config.lab import LabConfig
+from mamba_core.config.motion import ObstacleTrack
+from mamba_core.config.robot import RobotConfig
+from mamba_core.config.scenario import ScenarioConfig, given_r_s, sim_fault_errors, unsafe_end
 
 Model = TypeVar("Model", bound=BaseModel)
 

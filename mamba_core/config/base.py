@@ -20,7 +20,7 @@ from typing import Annotated, Any, TypeVar
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 from pydantic.fields import FieldInfo
 
-from mamba_hil.visible_text import first_hidden
+from mamba_core.visible_text import first_hidden
 
 MAX_DISTANCE_M = 100_000.0  # coordinates: a field site of 100 km around the origin (floats keep 0.1 nm there)
 MAX_ITEMS = 64  # the default length limit of a list in a config file
@@ -64,7 +64,7 @@ def _one_line(value: str) -> str:
 
 
 # After text(n): a string without a control or format character (no newline, tab, ANSI escape or bidi
-# override: mamba_hil.visible_text), ``Annotated[str, text(n), ONE_LINE]``.
+# override: mamba_core.visible_text), ``Annotated[str, text(n), ONE_LINE]``.
 ONE_LINE = AfterValidator(_one_line)
 
 

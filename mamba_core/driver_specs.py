@@ -7,8 +7,8 @@ import uuid
 from typing import TYPE_CHECKING
 
 from drivers.joint_spec import CanChannel, JointBusSpec, JointModule
-from mamba_hil.config.lab import CanBusSpec, QtmSpec
-from mamba_hil.config.robot import RobotConfig
+from mamba_core.config.lab import CanBusSpec, QtmSpec
+from mamba_core.config.robot import RobotConfig
 
 if TYPE_CHECKING:
     import can

@@ -2,7 +2,7 @@
 
 A newline in a name read from a file would start a line of its own in the log ("run ended: ..." forged),
 an ANSI escape would recolour or erase the terminal, a bidi override would reorder what follows. Names are
-refused at load when they hold one (:func:`mamba_hil.config.base.line`); whatever free text still reaches
+refused at load when they hold one (:func:`mamba_core.config.base.line`); whatever free text still reaches
 an output (a scenario's description, an exception's message, a reply from the network) goes through
 :func:`visible` at the edge, which writes each such character as its Python escape (``\\n``, ``\\x1b``,
 ``\\u202e``).

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mamba_hil.visible_text import visible
+from mamba_core.visible_text import visible
 
 
 class ConfigError(ValueError):

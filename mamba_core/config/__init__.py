@@ -1,8 +1,8 @@
 """Configuration: YAML files validated at load into frozen, typed objects."""
 
-from mamba_hil.config.errors import ConfigError
-from mamba_hil.config.lab import LabConfig
-from mamba_hil.config.loader import (
+from mamba_core.config.errors import ConfigError
+from mamba_core.config.lab import LabConfig
+from mamba_core.config.loader import (
     CONFIG_DIR,
     DEFAULT_SCENARIO,
     Mission,
@@ -11,8 +11,8 @@ from mamba_hil.config.loader import (
     load_mission,
     load_robot,
 )
-from mamba_hil.config.robot import RobotConfig
-from mamba_hil.config.scenario import ScenarioConfig
+from mamba_core.config.robot import RobotConfig
+from mamba_core.config.scenario import ScenarioConfig
 
 __all__ = [
     "CONFIG_DIR",

@@ -1,6 +1,6 @@
 """How a scenario obstacle moves: its track, a pure function of time.
 
-A scenario obstacle with ``motion`` (``mamba_hil.config.scenario.MotionSpec``) starts at its ``center`` at
+A scenario obstacle with ``motion`` (``mamba_core.config.scenario.MotionSpec``) starts at its ``center`` at
 t = 0, the start of the simulated world (the plant's clock in lockstep and ``mamba-hil dynamic``, the
 preview's in ``mamba-hil kinematic``), and then either keeps a constant velocity or goes through timed
 waypoints in straight legs at constant speed, standing still after the last one. The kinematic and

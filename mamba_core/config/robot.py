@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from mamba_hil.config.base import Name, StrictModel, Vec2, bounded, bounded_int
+from mamba_core.config.base import Name, StrictModel, Vec2, bounded, bounded_int
 
 Coefficient = Annotated[float, bounded(0.0, 1000.0)]  # an explicit hydrodynamic coefficient (SI)
 RateHz = Annotated[float, bounded(1.0, 1000.0)]  # a CAN message rate: 1 Hz .. 1 kHz per module

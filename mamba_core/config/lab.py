@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from mamba_hil.config.base import (
+from mamba_core.config.base import (
     MAX_ITEMS,
     ONE_LINE,
     AngleDeg,

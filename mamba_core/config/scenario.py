@@ -19,7 +19,7 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from mamba_hil.config.base import (
+from mamba_core.config.base import (
     MAX_ITEMS,
     AngleDeg,
     FilePath,
@@ -35,11 +35,11 @@ from mamba_hil.config.base import (
     bounded,
     text,
 )
-from mamba_hil.config.motion import ObstacleTrack
+from mamba_core.config.motion import ObstacleTrack
 from mamba_vocabulary import FaultKind, MovingObstacleMethod, SimFaultKind
 
 if TYPE_CHECKING:
-    from mamba_hil.config.robot import RobotConfig
+    from mamba_core.config.robot import RobotConfig
 
 
 MAX_WAYPOINTS = 50_000  # a GPS track or a planner's polyline sampled every few cm (and a file of <= 1 MiB)
@@ -81,7 +81,7 @@ class MotionSpec(StrictModel):
     """How an obstacle moves from its ``center`` at t = 0 (the start of the simulated world), one of:
     ``velocity`` [vx, vy] in m/s; ``speed_m_s`` with ``heading_deg`` (the same velocity in the polar form a
     sweep varies, 0 deg = +x, counter-clockwise); ``waypoints`` [{at_s, position}] reached in straight legs
-    at constant speed, still after the last (:class:`mamba_hil.config.motion.ObstacleTrack`)."""
+    at constant speed, still after the last (:class:`mamba_core.config.motion.ObstacleTrack`)."""
 
     velocity: Vec2[Annotated[float, bounded(-MAX_SPEED_M_S, MAX_SPEED_M_S)]] | None = None
     speed_m_s: Annotated[float, bounded(0.0, MAX_SPEED_M_S)] | None = None
