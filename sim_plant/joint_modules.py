@@ -10,16 +10,12 @@ Each module behaves like the firmware the protocol (``drivers/mamba_joints.dbc``
 - a status frame at ``robot.can.status_rate_hz``.
 Time comes only from ``tick(now)``, so a lockstep run on a simulated clock is deterministic.
 
-Run standalone on a bus (``python -m sim_plant.joint_modules --robot FILE [--lab FILE] [--channel vcan0]``):
-the modules on the plant in real time, for HIL tests of the daemon's driver.
+On a bus in real time, for HIL tests of the daemon's driver: ``python -m mamba_hil.runners.modules_rig``.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -29,7 +25,7 @@ import numpy as np
 from cantools.database.can import Signal
 
 from drivers.can_capture import innermost
-from drivers.can_endpoint import CanBusError, CanEndpoint, EndpointStats
+from drivers.can_endpoint import CanEndpoint, EndpointStats
 from drivers.inprocess_bus import InProcessBus
 from drivers.joint_protocol import Frame, JointProtocol, Reference, Status
 from mamba_core.config.lab import CanBusSpec
@@ -264,89 +260,3 @@ class EmulatedModules(CanEndpoint):
         if node.rejected:
             faults.add(FaultKind.REFERENCE_REJECTED)
         return frozenset(faults)
-
-
-
-def run_realtime(
-    robot: RobotConfig,
-    can_spec: CanBusSpec,
-    duration_s: float,
-    step_s: float = 0.002,
-    tick_s: float = 0.005,
-    plant_share: float = 0.5,
-) -> tuple[ModuleStats, float]:
-    """The modules on a fresh plant (straight, at rest) in real time for ``duration_s`` (inf: until SIGTERM).
-
-    The modules tick every ``tick_s`` and keep their status schedule whatever the plant costs: after each
-    tick the plant steps towards real time for at most ``plant_share`` of a tick. Returns the stats and
-    how far (s) the plant was behind real time at the end (0 when the machine kept up).
-    """
-    import signal
-
-    from sim_plant.params import PlantParams
-    from sim_plant.plant import Plant
-    from sim_plant.simulated_robot import SimulatedRobot
-
-    plant = Plant(PlantParams.from_robot(robot, step_s=step_s))
-    plant.reset(cm=(0.0, 0.0), heading=0.0)
-    sim = SimulatedRobot(plant, EmulatedModules(robot, plant, can_spec=can_spec))  # no cameras
-    stop = False
-
-    def _stop(*_: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGTERM, _stop)
-    print("joint modules running", flush=True)
-    t0 = time.monotonic()
-    now = 0.0
-    k = 0
-    try:
-        while not stop and now < duration_s:
-            now = time.monotonic() - t0
-            sim.tick_modules(now)
-            deadline = time.monotonic() + plant_share * tick_s
-            while plant.t + step_s <= now and time.monotonic() < deadline:
-                sim.step()
-            k = max(k + 1, math.floor(now / tick_s) + 1)
-            time.sleep(max(0.0, t0 + k * tick_s - time.monotonic()))
-    finally:
-        sim.close()
-    return sim.modules.stats, max(0.0, now - plant.t)
-
-
-def main(argv: list[str] | None = None) -> int:
-    from mamba_core.config import ConfigError, load_lab, load_robot
-    from mamba_hil.arguments import RUN_SECONDS, number
-
-    parser = argparse.ArgumentParser(prog="python -m sim_plant.joint_modules", description=__doc__.split("\n")[0])
-    parser.add_argument("--robot", required=True, help="robot YAML (modules, rates, watchdog)")
-    parser.add_argument("--lab", help="lab YAML (CAN interface and channel); default: socketcan vcan0")
-    parser.add_argument("--channel", help="override the lab file's CAN channel")
-    parser.add_argument("--duration", type=RUN_SECONDS, default=math.inf, help="seconds to run (default: until SIGTERM)")
-    parser.add_argument("--plant-share", type=number(0.0, 1.0, low_open=True), default=0.5,
-                        help="at most this share of each 5 ms tick steps the plant (default %(default)s)")
-    args = parser.parse_args(argv)
-    try:
-        robot = load_robot(args.robot)
-        spec = load_lab(args.lab).can if args.lab else CanBusSpec()
-    except ConfigError as exc:
-        print(f"joint_modules: config error: {exc}", file=sys.stderr)
-        return 2
-    if args.channel:
-        spec = spec.model_copy(update={"channel": args.channel})
-    try:
-        stats, plant_lag = run_realtime(robot, spec, args.duration, plant_share=args.plant_share)
-    except CanBusError as exc:
-        print(f"joint_modules: {exc}", file=sys.stderr)
-        return 1
-    import resource
-
-    cpu = resource.getrusage(resource.RUSAGE_SELF)
-    print(f"joint modules stopped: {stats}; plant behind real time by {plant_lag:.3f} s; "
-          f"CPU {cpu.ru_utime + cpu.ru_stime:.2f} s", flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

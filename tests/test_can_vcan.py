@@ -120,7 +120,7 @@ def test_driver_and_modules_in_separate_processes_interoperate_on_vcan(processes
     load_file = tmp_path / "canbusload.log"
     with load_file.open("w") as sink:  # one line a second, worst-case bit stuffing (its default)
         load = processes(["stdbuf", "-oL", "canbusload", f"{CHANNEL}@{CanBusSpec().bitrate}"], stdout=sink)
-    modules = processes([sys.executable, "-m", "sim_plant.joint_modules", "--robot", str(robot_file),
+    modules = processes([sys.executable, "-m", "mamba_hil.runners.modules_rig", "--robot", str(robot_file),
                          "--channel", CHANNEL, "--plant-share", "0.1"])  # leave the CPU to the bus
     assert modules.stdout.readline().strip() == "joint modules running", modules.stderr.read()
     driver = processes([sys.executable, "-c", DRIVER, str(scenario_file), CHANNEL, str(DURATION_S)])
@@ -194,7 +194,7 @@ def test_the_drivers_capture_holds_what_candump_sees_on_the_wire(processes, tmp_
     dump_file = tmp_path / "candump.log"
     with dump_file.open("w") as sink:  # the witness with seconds of socket buffer: on a loaded machine it kept ~half
         dump = processes(["candump", "-L", "-r", str(WITNESS_BUFFER_BYTES), CHANNEL], stdout=sink)
-    modules = processes([sys.executable, "-m", "sim_plant.joint_modules", "--robot", str(mission.robot_path),
+    modules = processes([sys.executable, "-m", "mamba_hil.runners.modules_rig", "--robot", str(mission.robot_path),
                          "--channel", CHANNEL, "--plant-share", "0.1"])
     assert modules.stdout.readline().strip() == "joint modules running", modules.stderr.read()
     capture_file = tmp_path / "can.log"

@@ -1,4 +1,4 @@
-"""The real-time simulated robot (sim_plant.realtime.run_sim), as `mamba-hil run --with-sim` embeds it."""
+"""The real-time simulated robot (mamba_hil.runners.sim.run_sim), as `mamba-hil run --with-sim` embeds it."""
 
 import asyncio
 import dataclasses
@@ -9,7 +9,7 @@ import uuid
 import can
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from sim_plant.realtime import run_sim
+from mamba_hil.runners.sim import run_sim
 from support.run_support import private_scenario
 
 
@@ -57,7 +57,7 @@ def test_the_sim_names_the_bus_it_really_uses(tmp_path, caplog):
     assert mission.lab.can.interface == "socketcan"
     sim_bus, daemon_bus = inprocess_pair(mission.lab.can)
     try:
-        with caplog.at_level("INFO", logger="sim_plant.realtime"):
+        with caplog.at_level("INFO", logger="mamba_hil.runners.sim"):
             asyncio.run(run_sim(mission, bus=sim_bus, duration_s=0.1))
     finally:
         daemon_bus.shutdown()

@@ -73,7 +73,7 @@ async def run_with_sim(mission: Mission, runs_dir: Path | None, persist: bool,
     """
     from mamba_core.driver_specs import inprocess_pair
     from mamba_hil import log_channels as ch
-    from sim_plant.realtime import run_sim
+    from mamba_hil.runners.sim import run_sim
 
     runs: list[DaemonCore] = []  # the daemon's run in progress, last
 

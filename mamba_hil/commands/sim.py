@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 async def _serve(mission: Mission, duration_s: float | None, view=None):
-    from sim_plant.realtime import run_sim
+    from mamba_hil.runners.sim import run_sim
 
     ready = asyncio.Event()
     try:

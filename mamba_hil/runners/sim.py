@@ -21,7 +21,7 @@ from mamba_hil.precise_sleep import sleep_until
 from mamba_hil.stop_signals import STOP_SIGNALS
 from sim_plant.simulated_robot import SimulatedRobot
 
-LOG = logging.getLogger("sim_plant.realtime")
+LOG = logging.getLogger("mamba_hil.runners.sim")
 
 FRAME_CLOCK_SPIN_S = 0.0012  # above the event loop's 1 ms timer slack: capture frames within ~0.1 ms of their time
 # after a capture, the plant's work waits this long (at most a quarter period): the daemon's tick on the pose comes first
