@@ -12,7 +12,7 @@ import sys
 from mamba_core.config import ConfigError
 from mamba_core.visible_text import visible
 from mamba_hil import __version__
-from mamba_hil.commands.startup import StartupError
+from mamba_hil.startup import StartupError
 from mamba_vocabulary import ExitCode
 
 # Each command -> the module that registers it (register(subparsers); its parser sets func(args) -> exit

@@ -283,7 +283,7 @@ def test_other_bus_errors_are_the_drivers_line_not_a_missing_interface():
     from dataclasses import replace
 
     from drivers.can_endpoint import CanBusError
-    from mamba_hil.commands.startup import can_unavailable
+    from mamba_hil.startup import can_unavailable
 
     unknown_node = replace(SPEC, modules=(replace(SPEC.modules[0], node_id=63),))
     with pytest.raises(CanBusError) as info:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil.commands.startup import SUGGESTED_TXQUEUELEN, CanLink, can_link_problem
+from mamba_hil.startup import SUGGESTED_TXQUEUELEN, CanLink, can_link_problem
 from mamba_vocabulary import ExitCode
 from support.run_support import free_port
 

@@ -9,7 +9,7 @@ import subprocess
 import can
 import pytest
 
-from mamba_hil.commands.startup import CanLink, can_link_problem, read_can_link
+from mamba_hil.startup import CanLink, can_link_problem, read_can_link
 
 pytestmark = pytest.mark.vcan
 CHANNEL = "vcan0"

@@ -7,7 +7,7 @@ import pytest
 
 from drivers.wire_json import CommandRequest
 from mamba_hil.commands import ctl
-from mamba_hil.commands.zenoh_session import command_answer
+from mamba_hil.zenoh_session import command_answer
 from mamba_vocabulary import Command, State
 
 STATES = [*State, "idle"]  # "idle": a --persist daemon between runs

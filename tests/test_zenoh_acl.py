@@ -23,7 +23,7 @@ import zenoh
 from drivers.wire_json import encode_command, encode_pose
 from drivers.zenoh_link import CommandReply, CommandRequest, ZenohLink
 from mamba_core.config.lab import ZenohSpec
-from mamba_hil.commands.zenoh_session import session_spec
+from mamba_hil.zenoh_session import session_spec
 from mamba_vocabulary.samples import PoseSample
 from support.zenoh_support import Inbox, endpoint, free_port, raw_session, wait_for
 

@@ -26,7 +26,7 @@ from drivers.zenoh_settings import SessionSpec, ZenohKeys, access_control_sectio
 from mamba_core.config import CONFIG_DIR, ConfigError, LabConfig, load_lab
 from mamba_core.config.lab import ZenohSpec
 from mamba_core.config.loader import validate
-from mamba_hil.commands.zenoh_session import check_lab, session_spec
+from mamba_hil.zenoh_session import check_lab, session_spec
 
 LAB = Path("lab.yaml")
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -180,7 +180,7 @@ class ZenohSpec(StrictModel):
     A session that can reach or be reached from another machine (an endpoint not on loopback,
     scouting, whatever ``extra`` sets) needs ``access_control.enabled`` and ``auth`` or mutual
     ``tls``: the effective zenoh config is judged when a command loads the file
-    (``mamba_hil/commands/zenoh_session.py``), so that no remote machine commands the daemon by default.
+    (``mamba_hil/zenoh_session.py``), so that no remote machine commands the daemon by default.
     """
 
     mode: Literal["peer", "client"] = "peer"

@@ -8,7 +8,7 @@ from dataclasses import replace
 from mamba_core.config import LabConfig, Mission, load_mission
 from mamba_core.config.loader import validate
 from mamba_hil.arguments import PORT
-from mamba_hil.commands.zenoh_session import check_lab
+from mamba_hil.zenoh_session import check_lab
 
 
 def add_config_arguments(p: argparse.ArgumentParser, default: str | None = None) -> None:

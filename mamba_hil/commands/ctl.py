@@ -41,7 +41,7 @@ import yaml
 from mamba_core.config import load_lab, load_mission
 from mamba_core.visible_text import visible
 from mamba_hil.arguments import number
-from mamba_hil.commands.zenoh_session import check_lab
+from mamba_hil.zenoh_session import check_lab
 from mamba_vocabulary import Command, ExitCode, MissionVerdict, State
 
 REPLY_TIMEOUT_S = 5.0

@@ -13,7 +13,7 @@ from mcap.exceptions import InvalidMagic, McapError
 
 from mamba_hil import log_channels as ch
 from mamba_hil import runlog
-from mamba_hil.commands.startup import check_writable_dir
+from mamba_hil.startup import check_writable_dir
 from mamba_vocabulary import ExitCode
 
 

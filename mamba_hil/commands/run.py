@@ -12,7 +12,8 @@ from mamba_core.config import Mission
 from mamba_hil import live_view, rt_process, run_folder, service_log
 from mamba_hil.arguments import integer
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
-from mamba_hil.commands.startup import (
+from mamba_hil.runners.daemon import DaemonResult, RealTimeOptions, run_daemon
+from mamba_hil.startup import (
     StartupError,
     can_unavailable,
     check_can_interface,
@@ -20,7 +21,6 @@ from mamba_hil.commands.startup import (
     check_writable_dir,
     port_unavailable,
 )
-from mamba_hil.runners.daemon import DaemonResult, RealTimeOptions, run_daemon
 from mamba_hil.summary import format_outcome
 
 if TYPE_CHECKING:

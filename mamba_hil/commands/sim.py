@@ -9,7 +9,7 @@ from mamba_core.config import Mission
 from mamba_hil import live_view, service_log
 from mamba_hil.arguments import RUN_SECONDS
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
-from mamba_hil.commands.startup import StartupError, can_unavailable, check_resolvable, port_unavailable
+from mamba_hil.startup import StartupError, can_unavailable, check_resolvable, port_unavailable
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from mamba_hil.arguments import integer
-from mamba_hil.commands.startup import check_writable_dir
+from mamba_hil.startup import check_writable_dir
 from mamba_vocabulary import ExitCode
 
 RUN_DOC = """Run every point of a sweep spec (docs/sweep.md) and write DIR/results.parquet (one row per point)

@@ -382,7 +382,7 @@ async def run_daemon(mission: Mission, runs_dir: Path | None = None, *, bus=None
     from drivers.qtm_mocap import QtmMocap
     from drivers.zenoh_link import ZenohLink
     from mamba_core.driver_specs import can_channel, joint_bus_spec, qtm_driver_spec
-    from mamba_hil.commands.zenoh_session import command_answer, session_spec
+    from mamba_hil.zenoh_session import command_answer, session_spec
 
     lab = mission.lab
     loop = asyncio.get_running_loop()

@@ -24,11 +24,11 @@ from drivers.can_capture import FrameLog
 from mamba_core.config import Mission
 from mamba_hil import log_channels as ch
 from mamba_hil import run_folder
-from mamba_hil.commands.startup import StartupError
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
 from mamba_hil.log_writer import BatchSink, LogWriter
 from mamba_hil.run_outputs import HeldOutputs, Observer, RunOutputs
 from mamba_hil.runners import log_process
+from mamba_hil.startup import StartupError
 from mamba_hil.timebase import TimeBase
 from mamba_vocabulary import FaultKind
 from mamba_vocabulary.samples import PoseSample

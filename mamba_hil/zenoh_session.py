@@ -2,9 +2,10 @@
 
 The driver (:mod:`drivers.zenoh_settings`) takes its own :class:`SessionSpec` and judges the
 effective zenoh config with :mod:`drivers.zenoh_exposure`; the config core (:mod:`mamba_core.config`)
-imports no driver. This application-layer module joins the two: :func:`session_spec` converts, and
-:func:`check_lab` runs the driver's whole check when a command loads its configuration, re-raising
-a refusal as the config error of the lab file, naming the field (``zenoh.extra.listen/endpoints``).
+imports no driver. This module of the application, below ``commands/`` and ``runners/`` (both use it),
+joins the two: :func:`session_spec` converts, and :func:`check_lab` runs the driver's whole check when a
+command loads its configuration, re-raising a refusal as the config error of the lab file, naming the
+field (``zenoh.extra.listen/endpoints``).
 """
 
 from __future__ import annotations
