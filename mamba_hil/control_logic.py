@@ -35,7 +35,6 @@ import numpy as np
 
 from mamba_core.body_geometry import estimate_links
 from mamba_core.config import ConfigError, Mission, ScenarioConfig
-from mamba_hil import log_channels as ch
 from mamba_hil.gait import clamp_references, lateral_undulation
 from mamba_hil.guidance_chain import ControlStep, GuidanceController
 from mamba_hil.joint_motion import JointMotionMonitor
@@ -45,6 +44,7 @@ from mamba_hil.obstacle_tracker import ObstacleTracker
 from mamba_hil.obstacles import ObstacleState, any_moving, known_states
 from mamba_hil.path import PolylinePath
 from mamba_hil.pose_judge import FROZEN_WINDOW_S, FrozenWatch, PoseJudge
+from mamba_hil.run_log import log_channels as ch
 from mamba_hil.sensed_obstacles import SensedStore
 from mamba_hil.summary import Outcome, RunSummary, judge
 from mamba_vocabulary import Command, FaultKind, LostObstacleResponse, MissionVerdict, Mode, State, Stop, StopReason

@@ -1,5 +1,5 @@
 """The run as Foxglove draws it: messages of Foxglove's well-known schemas (foxglove-sdk), derived from
-the run's own channels (:mod:`mamba_hil.log_channels`).
+the run's own channels (:mod:`mamba_hil.run_log.log_channels`).
 
 One :class:`FoxgloveView` per run turns each logged message into zero or more Foxglove messages; the
 recorder writes them into the MCAP beside the project's channels and the live view streams them. The
@@ -37,8 +37,8 @@ from foxglove.messages import (
 )
 
 from mamba_core.body_geometry import links_from_head
-from mamba_hil import log_channels as ch
-from mamba_hil import run_events
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import run_events
 from mamba_hil.timebase import epoch_ns
 
 TF = "/tf"  # FrameTransform: world -> head_marker, cm_estimate, cm_true

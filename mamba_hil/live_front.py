@@ -42,7 +42,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 from websockets.typing import Subprotocol
 
-from mamba_hil.service_log import RepeatBackoff
+from mamba_hil.run_log.service_log import RepeatBackoff
 
 LOG = logging.getLogger("mamba_hil.live_view")
 

@@ -2,9 +2,9 @@
 
 The same channels as the run's MCAP: the project's own (JSON, with their JSON Schemas) and the
 Foxglove view of them (:mod:`mamba_hil.foxglove_view`). The server runs in a process of its own
-(:mod:`mamba_hil.live_server`) for as long as the command: a ``--persist`` daemon's viewers stay
+(:mod:`mamba_hil.processes.live_server`) for as long as the command: a ``--persist`` daemon's viewers stay
 connected from one run to the next. It gets the records the log writer gets, the same batches
-(:class:`mamba_hil.log_writer.LogWriter` hands each to :meth:`LiveView.send` too), so the run's process
+(:class:`mamba_hil.run_log.log_writer.LogWriter` hands each to :meth:`LiveView.send` too), so the run's process
 encodes nothing more for it, and none of its work shares the control loop's interpreter. Handing a
 batch over never blocks: what the pipe cannot take waits, up to a bound, and a batch beyond that is
 dropped and counted.
@@ -28,14 +28,15 @@ import time
 from typing import Any
 
 from mamba_core.config import ConfigError
-from mamba_hil import log_pipe, rt_process
-from mamba_hil.log_pipe import Op
-from mamba_hil.recording import encode_json
+from mamba_hil import rt_process
+from mamba_hil.run_log import log_pipe
+from mamba_hil.run_log.log_pipe import Op
+from mamba_hil.run_log.recording import encode_json
 
 LOG = logging.getLogger("mamba_hil.live_view")
 
 LOOPBACK = "127.0.0.1"
-SERVER_MODULE = "mamba_hil.live_server"  # the server's process (python -m)
+SERVER_MODULE = "mamba_hil.processes.live_server"  # the server's process (python -m)
 PIPE_BYTES = 1 << 20  # the pipe's capacity: seconds of a run's records
 BACKLOG_BYTES = 1 << 20  # what waits beyond the pipe for a busy server, before batches are dropped
 CLOSE_TIMEOUT_S = 5.0  # how long close() lets the server take what waits, and end
@@ -140,7 +141,7 @@ class LiveView:
         self._hand_over(log_pipe.frame([(Op.RECORD, channel, data, t, True)]))
 
     def send(self, batch: bytes) -> None:
-        """A batch of the run log's (:class:`mamba_hil.log_writer.BatchSink`)."""
+        """A batch of the run log's (:class:`mamba_hil.run_log.log_writer.BatchSink`)."""
         self._hand_over(batch)
 
     def _hand_over(self, batch: bytes, droppable: bool = True) -> None:

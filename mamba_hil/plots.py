@@ -19,8 +19,8 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from mamba_hil import log_channels as ch
-from mamba_hil.runlog import RunLog
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log.log_reader import RunLog
 
 FIGURE_NAMES = ("trajectory.png", "heading.png", "phi0.png")
 # A value beyond this (m, s, rad) is no lab's, and matplotlib cannot place ticks near 1e308: not drawn

@@ -1,7 +1,7 @@
 """systemd service notification (sdnotify): READY when armed, STATUS lines, the watchdog from the loop,
 STOPPING when the daemon begins to shut down.
 
-An observer of the run outputs (:class:`mamba_hil.run_outputs.RunOutputs`): it reads the state, the
+An observer of the run outputs (:class:`mamba_hil.run_log.run_outputs.RunOutputs`): it reads the state, the
 mode and the poses from the messages the run logs anyway, and pings the watchdog on every control tick
 (``/loop_timing``), at most twice per ``WATCHDOG_USEC``. A hung control loop therefore stops the pings
 and systemd restarts the daemon. Between runs the daemon's hold-straight loop calls :meth:`watchdog`.
@@ -17,8 +17,8 @@ from typing import Any
 
 import sdnotify
 
-from mamba_hil import log_channels as ch
-from mamba_hil import run_events
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import run_events
 
 STATUS_PERIOD_S = 1.0  # control time between STATUS lines when nothing changes
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from typing import Any, Protocol
 
-from mamba_hil import log_channels as ch
-from mamba_hil import run_events
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import run_events
 
 PERIOD_S = 0.1
 

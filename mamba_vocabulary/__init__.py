@@ -120,7 +120,7 @@ class FaultKind(StrEnum):
     POSE_RECOVERED = "pose_recovered"
     NON_FINITE = "non_finite"  # the plant or the estimate became NaN/inf
     COMMAND_REFUSED = "command_refused"  # a command the state does not allow
-    LOG_REJECTED = "log_rejected"  # a message the run log refused (mamba_hil.recording)
+    LOG_REJECTED = "log_rejected"  # a message the run log refused (mamba_hil.run_log.recording)
     # loop integrity (issue 23): joint angles and poses judged by what the robot can do
     JOINT_ANGLE_IMPLAUSIBLE = "joint_angle_implausible", True  # measured beyond the joint limit + its margin
     JOINT_TRACKING_ERROR = "joint_tracking_error", True  # mean reference - measurement beyond what the servo allows

@@ -21,7 +21,7 @@ from drivers.joint_bus import JointBus
 from drivers.joint_protocol import DBC_PATH
 from mamba_core.config import CONFIG_DIR, load_mission, load_robot
 from mamba_core.driver_specs import MAX_NODES, joint_bus_spec
-from mamba_hil import run_folder
+from mamba_hil.run_log import run_folder
 from sim_plant.joint_modules import EmulatedModules
 
 DB = cantools.database.load_file(str(DBC_PATH))

@@ -17,7 +17,7 @@ from drivers.inprocess_bus import InProcessBus, inject_bus_off
 from drivers.joint_bus import BUS_NODE, JointBus
 from mamba_core.config import CONFIG_DIR, load_mission, load_robot
 from mamba_core.driver_specs import MAX_NODES, joint_bus_spec
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 from mamba_vocabulary import FaultKind
 
 ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")
@@ -180,7 +180,7 @@ def test_a_bus_off_in_lockstep_ends_the_run_in_the_named_fault_within_2_s(tmp_pa
     assert at["t"] is not None
     assert s["stop"]["reason"] == "module_fault" and s["stop"]["detail"] == "CAN bus: bus off"
     assert s["outcome"]["exit_code"] == 1 and s["bus"]["bus_off"] == 1
-    faults = runlog.load(result.run_dir, {"/faults"}).messages["/faults"]
+    faults = log_reader.load(result.run_dir, {"/faults"}).messages["/faults"]
     first = next(f for f in faults if f["kind"] == "bus_off")
     assert first["node_id"] is None and 0.0 <= first["t"] - at["t"] <= 2.0
     json.dumps(s)  # the summary stays plain JSON with the new counters

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import argparse
 
-from mamba_hil import service_log
 from mamba_hil.cli import build_parser
 from mamba_hil.commands import sweep
+from mamba_hil.run_log import service_log
 
 
 def _commands(parser: argparse.ArgumentParser, prefix: str = "mamba-hil"):

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, example, given, settings
 
 from mamba_core.config import CONFIG_DIR
 from mamba_core.visible_text import first_hidden, visible
-from mamba_hil import service_log
+from mamba_hil.run_log import service_log
 from support.hostile_text import FORGED, names, yaml_quoted
 
 # The lines of demo's report, by how they start (summary.format_summary, format_outcome, demo.report).

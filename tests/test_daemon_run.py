@@ -18,8 +18,8 @@ import pytest
 import yaml
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil import runlog
-from mamba_hil.log_writer import own_process_by_default
+from mamba_hil.run_log import log_reader
+from mamba_hil.run_log.log_writer import own_process_by_default
 from mamba_vocabulary import ExitCode
 from support.run_support import ctl, free_port, private_scenario, rearm_then_exit, wait_for_state, wait_until_complete
 
@@ -66,7 +66,7 @@ def test_sigterm_gives_an_orderly_stop_and_a_complete_run_folder(short_scenario,
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     assert log.complete
     states = [m["state"] for m in log.channel("/state")]
     assert states == ["wait", "armed", "running", "stopping", "stopped"]
@@ -93,7 +93,7 @@ def test_a_second_signal_aborts_to_zero_at_once(short_scenario, tmp_path):
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=60)
     assert proc.returncode == 3
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     states = log.channel("/state")
     assert [m["state"] for m in states][-2:] == ["stopping", "aborted"]
     t_abort = states[-1]["t"]
@@ -109,7 +109,7 @@ def test_sigkill_leaves_a_readable_log(short_scenario, tmp_path):
     proc.kill()
     proc.communicate(timeout=30)
     own = own_process_by_default()  # a log writer of its own outlives the daemon and completes the file
-    log = wait_until_complete(run_dir) if own else runlog.load(run_dir)
+    log = wait_until_complete(run_dir) if own else log_reader.load(run_dir)
     assert log.complete == own
     poses = log.column("/pose", "t")
     refs_t = log.column("/joint_refs", "t")
@@ -161,7 +161,7 @@ def test_zenoh_commands_drive_the_lifecycle(short_scenario, tmp_path):
     command("stop")
     proc.communicate(timeout=60)
     assert proc.returncode == 0
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     states = log.channel("/state")
     assert [m["state"] for m in states] == ["wait", "armed", "running", "stopping", "stopped"]
     assert states[2]["reason"] == "start by zenoh" and states[3]["reason"] == "stop by zenoh"
@@ -194,7 +194,7 @@ def test_a_persistent_daemon_is_rearmed_for_a_second_run(short_scenario, tmp_pat
     second = rearm_then_exit(runs, first, lab, proc)
     assert proc.returncode == 0
     for run_dir in (first, second):
-        log = runlog.load(run_dir)
+        log = log_reader.load(run_dir)
         assert log.complete and [m["state"] for m in log.channel("/state")][-1] == "stopped"
         assert (run_dir / "trajectory.png").exists()
 
@@ -225,7 +225,7 @@ def test_the_daemon_takes_its_poses_from_the_zenoh_mocap_bridge(short_scenario, 
         if daemon.poll() is None:
             daemon.kill()
     assert daemon.returncode == 0
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     poses = log.channel("/pose")
     assert poses and {p["source"] for p in poses} == {"zenoh"}
     assert log.count("/guidance") > 10

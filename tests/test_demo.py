@@ -10,8 +10,8 @@ import pytest
 
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.scenario import SimFault
-from mamba_hil import runlog
 from mamba_hil.plots import FIGURE_NAMES
+from mamba_hil.run_log import log_reader
 from mamba_hil.runners.fault_campaign import with_faults
 from mamba_hil.runners.lockstep import field_run
 from mamba_vocabulary import ExitCode
@@ -49,7 +49,7 @@ def test_lab_scenario_avoids_the_obstacle_and_returns_to_the_path(lab_run):
 @LAB_RUNS
 def test_lab_scenario_log_is_complete_and_consistent_with_the_rates(lab_run):
     name, _, run_dir = lab_run
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     assert log.complete
     for channel in ("/mission", "/state", "/pose", "/cm", "/guidance", "/control", "/joint_refs",
                     "/module_status", "/loop_timing", "/truth"):
@@ -93,7 +93,7 @@ def test_demo_without_figures_leaves_the_rest_of_the_folder_and_plot_draws_them_
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == ExitCode.INCOMPLETE, err  # 5 s: short of the path end
     (run_dir,) = runs.iterdir()
-    assert not list(run_dir.glob("*.png")) and runlog.load(run_dir).complete
+    assert not list(run_dir.glob("*.png")) and log_reader.load(run_dir).complete
     assert {"config.yaml", "can.log", "summary.json"} <= {p.name for p in run_dir.iterdir()}
     plot = subprocess.run([sys.executable, "-m", "mamba_hil.cli", "plot", str(run_dir)], capture_output=True, text=True,
                           timeout=120)
@@ -105,7 +105,7 @@ def test_lockstep_runs_are_deterministic(tmp_path):
     mission = short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 40.0)
     dirs = [asyncio.run(field_run(mission, tmp_path / str(k), figures=False)).run_dir for k in range(2)]
     assert not list(dirs[0].glob("*.png"))  # figures=False: none drawn, the log complete
-    logs = [runlog.load(d) for d in dirs]
+    logs = [log_reader.load(d) for d in dirs]
     for channel in CONTROL_CHANNELS:
         a, b = (lg.channel(channel) for lg in logs)
         assert len(a) > 100 and a == b, channel
@@ -134,7 +134,7 @@ def run_with_module_fault(tmp_path, node, fault):
     mission = with_faults(short(load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml"), 40.0),
                          SimFault(at_s=T_FAULT, kind=fault, node=node))
     result = asyncio.run(field_run(mission, tmp_path, figures=False))
-    return mission, runlog.load(result.run_dir)
+    return mission, log_reader.load(result.run_dir)
 
 
 def test_a_leak_mid_run_aborts_within_a_tick_and_is_logged(tmp_path):
@@ -169,7 +169,7 @@ def test_a_pose_dropout_holds_straight_then_stops(tmp_path):
                          SimFault(at_s=t_fault, kind="pose_dropout", value=40.0 - t_fault))
     c = mission.scenario.control
     result = asyncio.run(field_run(mission, tmp_path, figures=False))
-    log = runlog.load(result.run_dir)
+    log = log_reader.load(result.run_dir)
     warn = next(f for f in log.channel("/faults") if f["kind"] == "pose_timeout")
     stopping = next(m for m in log.channel("/state") if m["state"] == "stopping")
     last_valid = max(m["t"] for m in log.channel("/pose") if m["valid"])

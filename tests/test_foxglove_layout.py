@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from mamba_hil import foxglove_view as fv
-from mamba_hil import log_channels as ch
+from mamba_hil.run_log import log_channels as ch
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = ROOT / "config" / "foxglove" / "mamba-hil.json"

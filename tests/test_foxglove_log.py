@@ -11,8 +11,8 @@ import pytest
 from mcap.reader import make_reader
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil import log_channels as ch
 from mamba_hil.foxglove_view import CM_ESTIMATE, CM_TRUE, HEAD, HEAD_POSE, LOG, SCENE, TF, WORLD
+from mamba_hil.run_log import log_channels as ch
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 from support.foxglove_support import decode_strictly, message_class
 from support.run_support import LAB_RUNS

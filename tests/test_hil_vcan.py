@@ -20,8 +20,8 @@ import yaml
 
 from drivers.joint_protocol import DBC_PATH
 from mamba_core.config import CONFIG_DIR, load_mission, load_robot
-from mamba_hil import runlog
-from mamba_hil.log_writer import own_process_by_default
+from mamba_hil.run_log import log_reader
+from mamba_hil.run_log.log_writer import own_process_by_default
 from mamba_vocabulary import ExitCode
 from support import hil_support
 from support.run_support import (
@@ -66,7 +66,7 @@ def test_sim_and_daemon_as_two_processes_run_the_scenario(tmp_path):
     # "incomplete" (5), not a fault; the exit status is always the summary's outcome.
     assert daemon.returncode in (ExitCode.OK, ExitCode.INCOMPLETE), (summary["stop_reason"], summary["loop_timing"])
     assert daemon.returncode == summary["outcome"]["exit_code"]
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     assert log.complete
     assert [m["state"] for m in log.channel("/state")] == ["wait", "armed", "running", "stopping", "stopped"]
     ob = mission.obstacles[0]
@@ -108,7 +108,7 @@ def test_killing_the_sim_stops_the_daemon_in_order_and_it_can_be_rearmed(scenari
         sim.kill()
         sim.communicate(timeout=30)
         wait_for_state(runs, "stopped", daemon)
-        log = runlog.load(first)
+        log = log_reader.load(first)
         states = log.channel("/state")
         assert [m["state"] for m in states][-2:] == ["stopping", "stopped"]
         stopping = states[-2]
@@ -128,7 +128,7 @@ def test_killing_the_sim_stops_the_daemon_in_order_and_it_can_be_rearmed(scenari
         stop(sim)
         stop(daemon)
     assert daemon.returncode == 0
-    refs = np.array([m["horizontal"] for m in runlog.load(first).channel("/joint_refs")])
+    refs = np.array([m["horizontal"] for m in log_reader.load(first).channel("/joint_refs")])
     np.testing.assert_allclose(refs[-1], 0.0, atol=1e-12)
     summary = json.loads((second / "summary.json").read_text())
     assert summary["final_state"] == "stopped" and summary["stop_reason"] == "stop by SIGTERM"
@@ -167,7 +167,7 @@ def test_killing_the_daemon_leaves_the_robot_straight_and_a_new_daemon_takes_ove
     try:
         first = wait_for_state(runs, "running", daemon)
         time.sleep(4.0)
-        states = [m["state"] for m in runlog.load(first).channel("/state")]
+        states = [m["state"] for m in log_reader.load(first).channel("/state")]
         assert states[-1] == "running" and daemon.poll() is None, states  # still swimming when killed
         witness = can.Bus(interface="socketcan", channel="vcan0", can_filters=status_ids)
         daemon.kill()
@@ -205,7 +205,7 @@ def test_killing_the_daemon_leaves_the_robot_straight_and_a_new_daemon_takes_ove
     # A log writer of its own completes the killed daemon's file; on one core (this guest) the daemon wrote
     # it itself: readable up to its last flush.
     own = own_process_by_default()
-    killed_log = wait_until_complete(first) if own else runlog.load(first)
+    killed_log = wait_until_complete(first) if own else log_reader.load(first)
     assert "running" in [m["state"] for m in killed_log.channel("/state")] and killed_log.complete == own
     assert restarted.returncode == 0
     summary = json.loads((second / "summary.json").read_text())
@@ -239,7 +239,7 @@ def test_the_bus_going_down_mid_run_is_an_orderly_stop_and_nothing_crashes(scena
     assert summary["final_state"] == "stopped" and "references missed" in summary["stop_reason"], summary["stop_reason"]
     assert summary["bus"]["tx_errors"] > 0  # the sends that found the interface down were counted, not fatal
     assert summary["bus"]["refused_references"] > 0
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     assert log.complete and [m["state"] for m in log.channel("/state")][-2:] == ["stopping", "stopped"]
 
 

@@ -1,4 +1,4 @@
-"""``mamba-hil plot`` and the run-log reader (mamba_hil.runlog) on files nobody should hand them: bombs,
+"""``mamba-hil plot`` and the run-log reader (mamba_hil.run_log.log_reader) on files nobody should hand them: bombs,
 FIFOs, records that do not fit their schemas. Memory is the child's peak RSS (os.wait4), under an
 address-space limit that keeps the machine safe if the bound fails."""
 
@@ -19,8 +19,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.writer import CompressionType, Writer
 
-from mamba_hil import log_channels as ch
-from mamba_hil import plots, runlog
+from mamba_hil import plots
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_reader
 from mamba_vocabulary import ExitCode
 
 GiB = 1 << 30
@@ -136,8 +137,8 @@ def test_a_fifo_or_a_device_is_refused_at_once(tmp_path):
     status, err, _ = plot_in_child(tmp_path, tmp_path / "out")  # the folder: its run.mcap is the FIFO
     assert status == ExitCode.USAGE and "not a regular file (a FIFO)" in err
     assert_one_line(err)
-    with pytest.raises(runlog.UnreadableLog, match="a device"):
-        runlog.load("/dev/zero")
+    with pytest.raises(log_reader.UnreadableLog, match="a device"):
+        log_reader.load("/dev/zero")
 
 
 @pytest.mark.parametrize("extra, why", [
@@ -186,7 +187,7 @@ def test_the_readers_own_parsing_reads_what_the_mcap_package_reads(tmp_path, com
     with open(path, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages():
             theirs.setdefault(channel.topic, []).append(json.loads(message.data))
-    ours = runlog.load(path)
+    ours = log_reader.load(path)
     assert ours.complete and ours.messages == theirs
 
 
@@ -228,8 +229,8 @@ def hostile_records(draw) -> list[tuple[str, bytes]]:
 def test_any_record_is_read_and_drawn_or_refused_in_one_line(tmp_path, records):
     path = write_log(tmp_path / "run.mcap", records)
     try:
-        log = runlog.load(path, ch.FIGURE_CHANNELS)
-    except runlog.UnreadableLog as exc:
+        log = log_reader.load(path, ch.FIGURE_CHANNELS)
+    except log_reader.UnreadableLog as exc:
         assert "\n" not in str(exc) and "does not fit the channel's schema" in str(exc)
         return
     for draw in (plots.trajectory_figure, plots.heading_figure, plots.phi0_figure):
@@ -245,9 +246,9 @@ def test_any_bytes_after_a_valid_start_are_read_or_refused_without_a_crash(tmp_p
     damaged = folder / "run.mcap"
     damaged.write_bytes(whole[:cut] + data + whole[cut + len(data):])
     try:
-        runlog.load(damaged)
-    except runlog.UnreadableLog as exc:
+        log_reader.load(damaged)
+    except log_reader.UnreadableLog as exc:
         assert "\n" not in str(exc)
-    except runlog.McapError:  # not even a header, or not MCAP
+    except log_reader.McapError:  # not even a header, or not MCAP
         pass
 

@@ -16,11 +16,13 @@ import websockets
 from websockets.asyncio.server import serve
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil import live_front, live_server, live_view, log_pipe
-from mamba_hil import log_channels as ch
+from mamba_hil import live_front, live_view
 from mamba_hil.live_front import CONNECTIONS_MAX, HANDSHAKE_S, MESSAGE_MAX_BYTES, VIEWERS_MAX, Front
-from mamba_hil.log_pipe import Op
-from mamba_hil.recording import encode_json
+from mamba_hil.processes import live_server
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_pipe
+from mamba_hil.run_log.log_pipe import Op
+from mamba_hil.run_log.recording import encode_json
 from support.foxglove_ws_client import Stream, collect
 from support.run_support import DAEMON_PROCESSES
 

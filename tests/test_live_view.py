@@ -15,12 +15,14 @@ import time
 import pytest
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil import live_server, live_view, log_pipe
-from mamba_hil import log_channels as ch
+from mamba_hil import live_view
 from mamba_hil.foxglove_view import HEAD_POSE, LOG, SCENE, TF
 from mamba_hil.live_view import LOOPBACK, EndpointError, parse_endpoint
-from mamba_hil.log_pipe import Op
-from mamba_hil.recording import encode_json
+from mamba_hil.processes import live_server
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_pipe
+from mamba_hil.run_log.log_pipe import Op
+from mamba_hil.run_log.recording import encode_json
 from mamba_vocabulary import ExitCode
 from support.foxglove_ws_client import Stream, collect, connect_when_up
 from support.run_support import DAEMON_PROCESSES, cli, free_port, private_scenario

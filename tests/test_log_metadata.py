@@ -9,9 +9,10 @@ import pytest
 from mcap.reader import make_reader
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil import __version__, log_writer, run_folder, runlog
-from mamba_hil import log_channels as ch
-from mamba_hil.log_writer import LogWriter
+from mamba_hil import __version__
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_reader, log_writer, run_folder
+from mamba_hil.run_log.log_writer import LogWriter
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 
 
@@ -33,7 +34,7 @@ def test_the_log_carries_the_software_and_the_runs_configuration(tmp_path, own_p
     attached = attachments[run_folder.CONFIG_NAME]
     assert attached.data == config.read_bytes() and attached.media_type == "application/yaml"
     assert attached.log_time == LOCKSTEP_START_EPOCH_NS
-    log = runlog.load(tmp_path / "run.mcap")  # the project's reader: the metadata too, and the messages as before
+    log = log_reader.load(tmp_path / "run.mcap")  # the project's reader: the metadata too, and the messages as before
     assert log.metadata[log_writer.RUN_METADATA] == software and log.count(ch.MISSION) == 1 and log.complete
 
 

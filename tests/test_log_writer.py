@@ -1,4 +1,4 @@
-"""The run log written by a process of its own (mamba_hil.log_writer): the same file as in-process
+"""The run log written by a process of its own (mamba_hil.run_log.log_writer): the same file as in-process
 recording, refusals known at once, the file completed when the run's process dies, and a dead
 writer never stopping the run."""
 
@@ -16,12 +16,13 @@ import time
 import pytest
 from mcap.reader import make_reader
 
-from mamba_hil import log_channels as ch
-from mamba_hil import log_pipe, log_writer, plots, runlog
-from mamba_hil.log_pipe import Op
-from mamba_hil.log_writer import LogFile, LogWriter
-from mamba_hil.recording import CheckedChannels, encode_json
-from mamba_hil.runners import log_process
+from mamba_hil import plots
+from mamba_hil.processes import log_process
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_pipe, log_reader, log_writer
+from mamba_hil.run_log.log_pipe import Op
+from mamba_hil.run_log.log_writer import LogFile, LogWriter
+from mamba_hil.run_log.recording import CheckedChannels, encode_json
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 from test_recording import MISSION_MESSAGE, sample_messages
 
@@ -74,14 +75,14 @@ def test_the_writer_process_writes_the_file_in_process_recording_writes(tmp_path
     assert records(tmp_path / "run.mcap") == records(tmp_path / "reference.mcap")
     assert writer.counts == report["counts"] and writer.counts["/tf"] > 0 and writer.counts[ch.FAULTS] == TICKS + 1
     assert writer.view_errors == 0 and not writer.failed
-    log = runlog.load(tmp_path / "run.mcap")
+    log = log_reader.load(tmp_path / "run.mcap")
     assert log.complete and log.count(ch.LOOP_TIMING) == TICKS
 
 
 CHILD = textwrap.dedent(
     """
     import os, signal, sys
-    from mamba_hil.log_writer import LogWriter
+    from mamba_hil.run_log.log_writer import LogWriter
     from test_log_writer import run_messages
     writer = LogWriter(sys.argv[1], 0, flush_interval_s=3600.0)
     for channel, message, t in run_messages()[:-1]:
@@ -104,7 +105,7 @@ def test_a_killed_run_process_leaves_a_complete_file(tmp_path):
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and os.path.exists(f"/proc/{writer_pid}"):
         time.sleep(0.05)
-    log = runlog.load(path)
+    log = log_reader.load(path)
     assert log.complete and log.count(ch.LOOP_TIMING) == TICKS and log.count(ch.MISSION) == 1
 
 
@@ -165,7 +166,7 @@ def test_the_kept_messages_are_what_the_file_holds(tmp_path):
         log_file.write(channel, message, t)
     log_file.file.close()
     kept = log_file.file.kept_log()
-    assert kept is not None and kept.messages == runlog.load(tmp_path / "run.mcap").messages
+    assert kept is not None and kept.messages == log_reader.load(tmp_path / "run.mcap").messages
     assert kept.count(ch.FAULTS) == TICKS + 1 and kept.complete
 
 
@@ -191,7 +192,7 @@ def test_a_long_run_drops_its_copy_and_keeps_its_memory_bounded(tmp_path, monkey
         log_file.add(channel, encode_json(message), t, derive=True)
     log_file.close()
     assert log_file.kept_log() is None
-    assert runlog.load(tmp_path / "run.mcap").count(ch.CONTROL) == TICKS  # the file has it all
+    assert log_reader.load(tmp_path / "run.mcap").count(ch.CONTROL) == TICKS  # the file has it all
 
 
 @pytest.mark.parametrize("own_process", [True, False], ids=["writer process", "one core: in the run's process"])
@@ -205,9 +206,9 @@ def test_the_writer_draws_the_figures_the_file_gives(tmp_path, own_process):
     writer.close(figures_dir=tmp_path)
     figures = writer.wait_for_figures()
     assert sorted(os.path.basename(f) for f in figures) == sorted(plots.FIGURE_NAMES)
-    redrawn = plots.save_figures(runlog.load(tmp_path / "run.mcap", ch.FIGURE_CHANNELS), tmp_path / "redrawn")
+    redrawn = plots.save_figures(log_reader.load(tmp_path / "run.mcap", ch.FIGURE_CHANNELS), tmp_path / "redrawn")
     assert {os.path.basename(f): open(f, "rb").read() for f in figures} == {p.name: p.read_bytes() for p in redrawn}
-    assert runlog.load(tmp_path / "run.mcap").complete
+    assert log_reader.load(tmp_path / "run.mcap").complete
 
 
 @pytest.mark.parametrize("own_process", [True, False], ids=["writer process", "one core: in the run's process"])
@@ -222,7 +223,7 @@ def test_a_writer_without_figures_draws_none_and_completes_the_file(tmp_path, ow
     writer.close(figures_dir=tmp_path)
     assert writer.wait_for_figures() is None and not writer.failed
     assert not list(tmp_path.glob("*.png"))
-    assert runlog.load(tmp_path / "run.mcap").complete
+    assert log_reader.load(tmp_path / "run.mcap").complete
 
 
 def test_figures_that_cannot_be_drawn_are_reported_not_raised(tmp_path, caplog):
@@ -239,7 +240,7 @@ ONE_CORE = textwrap.dedent(
     """
     import os, sys
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # as on a one-core board
-    from mamba_hil.log_writer import LogWriter
+    from mamba_hil.run_log.log_writer import LogWriter
     writer = LogWriter(sys.argv[1], 0)
     print(writer.own_process)
     writer.close()
@@ -252,7 +253,7 @@ def test_on_one_core_the_log_is_written_in_the_runs_process(tmp_path):
                           text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split()[0] == "False"
-    assert runlog.load(tmp_path / "run.mcap").complete
+    assert log_reader.load(tmp_path / "run.mcap").complete
     if len(os.sched_getaffinity(0)) >= 2:
         writer = LogWriter(tmp_path / "other.mcap", 0)
         writer.close()

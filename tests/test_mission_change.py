@@ -18,8 +18,8 @@ import yaml
 from drivers.wire_json import MAX_MISSION_BYTES, MissionRequest, WireError, decode_mission, encode_mission
 from mamba_core.config import CONFIG_DIR, ConfigError, load_mission
 from mamba_core.config.scenario import MAX_OBSTACLES
-from mamba_hil import runlog
 from mamba_hil.mission_change import MIN_INTERVAL_S, MissionChange, changed_mission
+from mamba_hil.run_log import log_reader
 from mamba_hil.runners.dynamic import DynamicBatch
 from mamba_vocabulary import ExitCode, FaultKind
 
@@ -200,7 +200,7 @@ def test_a_lockstep_run_takes_a_changed_mission_at_a_safe_point_and_logs_it(tmp_
 
     result = asyncio.run(field_run(mission, tmp_path, on_tick=on_tick, figures=False))
     assert answers["good"] is None and "path.waypoints[1]" in answers["bad"]
-    log = runlog.load(result.run_dir)
+    log = log_reader.load(result.run_dir)
     first, changed = log.channel("/mission")
     assert "change" not in first and changed["change"]["id"] == "good"
     assert changed["t"] == changed["change"]["requested_t"] == pytest.approx(3.0, abs=0.02)
@@ -269,7 +269,7 @@ def test_ctl_mission_changes_a_running_daemon_s_path_and_obstacles_and_refuses_a
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     first, changed = log.channel("/mission")
     assert "change" not in first and changed["change"]["verdict"] == "applied" and changed["waypoints"][-1] == [40.0, 3.0]
     assert changed["change"]["source"].endswith("p.yaml + " + str(tmp_path / "o.yaml"))
@@ -302,7 +302,7 @@ def test_ctl_mission_prints_a_refusal_at_the_safe_point_and_exits_7(tmp_path):
         while not cm or cm[-1]["t"] < 10.0:  # the track must start far enough back for its speed bound
             assert time.monotonic() < deadline and proc.poll() is None, "the run never reached t = 10 s"
             time.sleep(0.5)
-            cm = runlog.load(run_dir, channels=["/cm"]).channel("/cm")
+            cm = log_reader.load(run_dir, channels=["/cm"]).channel("/cm")
         x, y, t = cm[-1]["x"], cm[-1]["y"], cm[-1]["t"]
         r_s = 1.0
         track = {"name": "drifter", "center": [x, y + r_s + 0.5], "r_s": r_s,

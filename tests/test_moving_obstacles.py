@@ -293,7 +293,7 @@ def test_lockstep_full_stack_keeps_r_s_of_the_issue_s_moving_obstacle_bodies_and
     same loop with the track known: the kinematic and dynamic tests above.)"""
     import asyncio
 
-    from mamba_hil import runlog
+    from mamba_hil.run_log import log_reader
     from mamba_hil.runners.lockstep import field_run
 
     plain = load_mission(SCENARIOS / scenario)
@@ -308,7 +308,7 @@ def test_lockstep_full_stack_keeps_r_s_of_the_issue_s_moving_obstacle_bodies_and
     assert near["r_s_entered"] is False and near["clearance_m"] >= 0.0 and s["returned_to_path"]
     assert abs(s["final_cross_track_mean_m"]) < 0.1
     assert [(w["from"], w["to"]) for w in s["mode_switches"]] == [(1, 2), (2, 1)]
-    log = runlog.load(result.run_dir)
+    log = log_reader.load(result.run_dir)
     moved = log.channel("/obstacles")  # where the daemon's tracker had the body at each update: on its track
     assert len(moved) == log.count("/guidance") > 100 and not any(any(m["lost"]) for m in moved)
     assert not log.channel("/faults")  # never lost, no fix refused

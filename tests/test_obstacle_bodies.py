@@ -253,7 +253,7 @@ def test_a_body_that_teleports_mid_run_is_held_and_the_run_goes_on(tmp_path):
     """The crossing body's fixes jump 5 m aside for 0.5 s at 30 s (a mislabelled marker, say): each refused
     (obstacle_refused once on /faults), the body held where it was, never lost; back on its track it is
     followed again and the run keeps r_s and ends on the path as without the jump."""
-    from mamba_hil import log_channels as ch
+    from mamba_hil.run_log import log_channels as ch
 
     class Faults:
         def __init__(self) -> None:

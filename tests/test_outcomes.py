@@ -15,9 +15,9 @@ import yaml
 
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.scenario import ScenarioConfig
-from mamba_hil import runlog
 from mamba_hil.cli import main
 from mamba_hil.guidance_chain import ControlStep
+from mamba_hil.run_log import log_reader
 from mamba_hil.runners.lockstep import field_run
 from mamba_hil.summary import RunSummary
 from mamba_vocabulary import ExitCode, StopReason
@@ -52,7 +52,7 @@ def test_a_plant_that_goes_non_finite_stops_the_run_at_once_with_a_named_reason(
     assert s["stop"]["reason"] == StopReason.PLANT_NON_FINITE and s["final_state"] == "aborted"
     assert s["outcome"]["exit_code"] == ExitCode.FAULT and any("plant state not finite" in p for p in s["outcome"]["problems"])
     assert all(math.isfinite(c) for c in s["min_clearance_m"]) and math.isfinite(s["final_cross_track_m"])
-    states = runlog.load(result.run_dir).channel("/state")
+    states = log_reader.load(result.run_dir).channel("/state")
     assert states[-1]["stop"] == "plant_non_finite" and t_nan <= states[-1]["t"] <= t_nan + 0.021
 
 

@@ -8,10 +8,11 @@ import os
 import numpy as np
 import pytest
 
-from mamba_hil import log_channels as ch
-from mamba_hil import plots, runlog
+from mamba_hil import plots
 from mamba_hil.cli import main
-from mamba_hil.recording import RunRecorder
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_reader
+from mamba_hil.run_log.recording import RunRecorder
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 OBSTACLE = {"name": "obstacle", "center": [8.0, 0.0], "r_s": 1.0, "r_m": 2.5}
@@ -77,12 +78,12 @@ def assert_pngs(paths):
 
 
 def test_the_three_figures_are_drawn_from_the_log_alone(run_dir, tmp_path):
-    assert_pngs(plots.save_figures(runlog.load(run_dir), tmp_path))
+    assert_pngs(plots.save_figures(log_reader.load(run_dir), tmp_path))
 
 
 @pytest.mark.parametrize("processes", [2, 3])
 def test_figures_drawn_side_by_side_are_the_figures_drawn_one_by_one(run_dir, tmp_path, processes):
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     one_by_one = plots.save_figures(log, tmp_path / "one")
     side_by_side = plots.save_figures(log, tmp_path / "side", processes)
     assert [p.read_bytes() for p in side_by_side] == [p.read_bytes() for p in one_by_one]
@@ -94,11 +95,11 @@ def test_a_drawing_process_that_fails_is_named(run_dir, tmp_path, monkeypatch):
 
     monkeypatch.setattr(plots, "heading_figure", broken)  # the second figure: the forked process's share
     with pytest.raises(RuntimeError, match="draw heading.png"):
-        plots.save_figures(runlog.load(run_dir), tmp_path, processes=2)
+        plots.save_figures(log_reader.load(run_dir), tmp_path, processes=2)
 
 
 def test_switch_times_and_mode2_spans_come_from_the_guidance_channel(run_dir):
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     flagged = [m["t"] for m in log.channel(ch.GUIDANCE) if m["switched"]]
     assert plots.switch_times(log).tolist() == flagged
     spans = plots.mode2_spans(log)
@@ -147,7 +148,7 @@ def test_a_log_killed_early_or_without_mission_still_gives_three_figures(run_dir
     empty.mkdir()
     with RunRecorder(empty / "run.mcap") as rec:
         rec.write(ch.STATE, {"t": 0.0, "state": "configure", "previous": None, "reason": None}, 0.0)
-    paths = plots.save_figures(runlog.load(empty), empty)
+    paths = plots.save_figures(log_reader.load(empty), empty)
     assert all(os.path.getsize(p) > 0 for p in paths)
 
 
@@ -171,7 +172,7 @@ def test_each_axis_shows_one_quantity_with_its_legend_off_the_data(tmp_path):
                                     "ilos_offset": 0.01 * t, "crab": 0.02}, t)
             rec.write(ch.CONTROL, {"t": t, "phi0": 0.0, "heading": 0.1, "heading_rate": 0.0, "heading_error": 0.0}, t)
             rec.write(ch.CM, {"t": t, "x": 0.1 * t, "y": 0.0, "heading": 0.1}, t)
-    log = runlog.load(path)
+    log = log_reader.load(path)
     for draw in (plots.trajectory_figure, plots.heading_figure, plots.phi0_figure):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
 

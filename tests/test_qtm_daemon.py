@@ -14,7 +14,7 @@ from drivers.qtm_capture import QtmCapture, QtmCaptureError
 from drivers.qtm_mocap import QtmDriverSpec
 from mamba_core.config import CONFIG_DIR
 from mamba_core.config.scenario import MocapSim, QtmServerSim
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 from sim_plant.qtm_server import QtmServer
 from support.asyncio_support import run
 from support.run_support import DAEMON_PROCESSES, free_port
@@ -76,7 +76,7 @@ def test_run_with_sim_over_udp_records_a_qtm_capture(tmp_path) -> None:
     assert summary["qtm_capture"] == {"file": f"{run_dir.name}.qtm", "error": None}
     saved = json.loads((tmp_path / "qtm" / f"{run_dir.name}.qtm").read_text())
     assert len(saved["frames"]) > 300  # > 3 s of the 100 Hz capture
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     assert [(m["event"], m.get("file")) for m in log.channel("/qtm_capture")] == [
         ("started", None), ("saved", f"{run_dir.name}.qtm")]
     assert summary["mocap"]["received"] > 30 and summary["mocap"]["rejected"] == 0
@@ -93,7 +93,7 @@ def test_a_failed_capture_is_a_warning_and_the_run_goes_on(tmp_path) -> None:
     assert summary["final_state"] == "stopped"
     assert summary["qtm_capture"]["file"] is None and "Wrong or missing password" in summary["qtm_capture"]["error"]
     assert "QTM capture not started" in done.stderr
-    assert [m["event"] for m in runlog.load(run_dir).channel("/qtm_capture")] == ["failed"]
+    assert [m["event"] for m in log_reader.load(run_dir).channel("/qtm_capture")] == ["failed"]
 
 
 def test_control_is_released_when_a_capture_step_fails(tmp_path) -> None:

@@ -9,7 +9,7 @@ import asyncio
 import qtm_rt
 
 from mamba_core.config import load_mission
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 from mamba_hil.runners import lockstep
 from mamba_vocabulary import FaultKind
 from support.scenario_support import short_scenario
@@ -41,7 +41,7 @@ def test_a_capture_started_mid_run_by_a_lab_script_does_not_stop_the_robot(tmp_p
     summary = result.summary
     assert summary["stop"]["reason"] == "duration_reached", summary["stop"]
     assert summary["mocap"]["reconnects"] == 0
-    log = runlog.load(result.run_dir)
+    log = log_reader.load(result.run_dir)
     frames = [(m["t"], m["frame"]) for m in log.channel("/pose")]
     restart = next(k for k, (_, f) in enumerate(frames) if k and f < frames[k - 1][1])
     assert frames[restart][1] <= 20 and frames[restart][0] >= SCRIPT_AT_S  # the capture's own numbering

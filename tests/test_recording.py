@@ -16,9 +16,10 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from mamba_core.config import DEFAULT_SCENARIO, load_mission
-from mamba_hil import foxglove_view, runlog
-from mamba_hil import log_channels as ch
-from mamba_hil.recording import RunRecorder, encode_json
+from mamba_hil import foxglove_view
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_reader
+from mamba_hil.run_log.recording import RunRecorder, encode_json
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS
 
 N_JOINTS = 9
@@ -72,7 +73,7 @@ def test_round_trip_gives_back_every_message_equal(tmp_path):
                 written.setdefault(name, []).append(message)
             rec.flush_if_due(wall_now=0.1 * k)
         counts = dict(rec.counts)
-    log = runlog.load(tmp_path)  # a run folder resolves to its run.mcap
+    log = log_reader.load(tmp_path)  # a run folder resolves to its run.mcap
     assert log.complete and log.undecodable == 0
     assert log.messages == written
     assert log.counts == {name: len(msgs) for name, msgs in written.items()}
@@ -110,7 +111,7 @@ def test_numpy_values_are_written_as_plain_json(tmp_path):
         assert ok
         assert rec.write(ch.LOOP_TIMING, {"t": 1.0, "period": np.float32(0.02), "compute": np.float64(0.001),
                                           "overruns": np.int64(4)}, 1.0)
-    log = runlog.load(tmp_path / "run.mcap")
+    log = log_reader.load(tmp_path / "run.mcap")
     refs = log.channel(ch.JOINT_REFS)[0]
     assert refs["enable"] is True and refs["vertical"] == [0.0] * N_JOINTS
     np.testing.assert_allclose(refs["horizontal"], np.linspace(-0.2, 0.2, N_JOINTS), rtol=1e-6)
@@ -148,7 +149,7 @@ def test_a_bad_message_becomes_a_fault_entry_and_the_log_goes_on(tmp_path, chann
         assert rec.write(channel, message, t) is False
         assert rec.write(ch.CM, good, 2.0)
         assert rec.rejected == 1 and rec.counts[ch.FAULTS] == 1 and rec.counts[ch.CM] == 2
-    log = runlog.load(tmp_path / "run.mcap")
+    log = log_reader.load(tmp_path / "run.mcap")
     assert log.channel(ch.CM)[-1] == good and log.count(ch.CM) == 2
     [fault] = log.channel(ch.FAULTS)
     assert fault["kind"] == "log_rejected" and fault["node_id"] is None
@@ -162,7 +163,7 @@ def test_write_after_close_is_refused_without_error(tmp_path):
     rec.close()
     assert rec.write(ch.CM, sample_messages(1.0)[ch.CM], 1.0) is False
     rec.flush_if_due(100.0)
-    assert runlog.load(tmp_path / "run.mcap").complete
+    assert log_reader.load(tmp_path / "run.mcap").complete
 
 
 def test_flush_if_due_puts_data_on_disk_only_once_the_interval_has_passed(tmp_path):
@@ -171,9 +172,9 @@ def test_flush_if_due_puts_data_on_disk_only_once_the_interval_has_passed(tmp_pa
     rec.flush_if_due(10.0)  # the first call starts the timer
     rec.write(ch.CM, sample_messages(0.0)[ch.CM], 0.0)
     rec.flush_if_due(10.4)
-    assert runlog.load(path).count(ch.CM) == 0
+    assert log_reader.load(path).count(ch.CM) == 0
     rec.flush_if_due(10.5)
-    reread = runlog.load(path)
+    reread = log_reader.load(path)
     assert reread.count(ch.CM) == 1 and not reread.complete
     rec.close()
 
@@ -187,7 +188,7 @@ def test_a_log_cut_anywhere_reads_back_a_prefix_of_what_was_written(tmp_path):
                 rec.write(name, sample_messages(t)[name], t)
             rec.flush_if_due(0.1 * k)  # a complete chunk every 5 ticks
     data = full_path.read_bytes()
-    full = runlog.load(full_path).messages
+    full = log_reader.load(full_path).messages
     header_end = 8 + 9 + int.from_bytes(data[9:17], "little")  # magic, then the Header record
     cut_path = tmp_path / "cut.mcap"
     seen = set()
@@ -195,9 +196,9 @@ def test_a_log_cut_anywhere_reads_back_a_prefix_of_what_was_written(tmp_path):
         cut_path.write_bytes(data[:cut])
         if cut < header_end:
             with pytest.raises(McapError, match="no MCAP header"):
-                runlog.load(cut_path)
+                log_reader.load(cut_path)
             continue
-        log = runlog.load(cut_path)
+        log = log_reader.load(cut_path)
         assert not log.complete
         for name, messages in log.messages.items():
             assert messages == full[name][: len(messages)]
@@ -209,18 +210,18 @@ def test_a_file_that_is_not_mcap_is_an_error(tmp_path):
     path = tmp_path / "run.mcap"
     path.write_bytes(b"not an mcap file at all")
     with pytest.raises(Exception, match="magic"):
-        runlog.load(path)
+        log_reader.load(path)
     with pytest.raises(FileNotFoundError):
-        runlog.load(tmp_path / "missing.mcap")
+        log_reader.load(tmp_path / "missing.mcap")
 
 
 def test_to_array_converts_by_content():
-    assert runlog.to_array([1, None, 2.5]).tolist()[::2] == [1.0, 2.5]
-    assert math.isnan(runlog.to_array([1, None, 2.5])[1])
-    assert runlog.to_array([True, False]).dtype == bool
-    assert runlog.to_array([[1, 2], [3, 4]]).shape == (2, 2)
-    assert runlog.to_array(["a", None]).dtype == object
-    assert runlog.to_array([[1, 2], [3]]).dtype == object
+    assert log_reader.to_array([1, None, 2.5]).tolist()[::2] == [1.0, 2.5]
+    assert math.isnan(log_reader.to_array([1, None, 2.5])[1])
+    assert log_reader.to_array([True, False]).dtype == bool
+    assert log_reader.to_array([[1, 2], [3, 4]]).shape == (2, 2)
+    assert log_reader.to_array(["a", None]).dtype == object
+    assert log_reader.to_array([[1, 2], [3]]).dtype == object
 
 
 def test_writers_on_several_threads_produce_a_consistent_log(tmp_path):
@@ -243,7 +244,7 @@ def test_writers_on_several_threads_produce_a_consistent_log(tmp_path):
                 thread.join()
         finally:
             sys.setswitchinterval(interval)
-    log = runlog.load(path)
+    log = log_reader.load(path)
     assert log.complete and log.count(ch.FAULTS) == 1200
     for node in (1, 3, 5, 7):
         counters = [int(m["message"]) for m in log.channel(ch.FAULTS) if m["node_id"] == node]

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil import run_folder
 from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.run_log import run_folder
 from mamba_vocabulary import ExitCode, FaultKind, State, StopReason
 from mamba_vocabulary.samples import PoseSample
 from support.run_support import free_port, private_scenario
@@ -133,7 +133,7 @@ def test_a_lost_log_before_the_run_moves_ends_it_and_a_stop_under_way_keeps_its_
 FILE_SIZE_LIMIT = textwrap.dedent(
     """
     import json, resource, sys, time
-    from mamba_hil.log_writer import LogWriter
+    from mamba_hil.run_log.log_writer import LogWriter
     from test_log_writer import run_messages
     resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
     writer = LogWriter(sys.argv[1], 0, own_process=sys.argv[2] == "own")
@@ -167,7 +167,7 @@ SUMMARY_ON_A_FULL_DISK = textwrap.dedent(
     """
     import json, os, sys
     from pathlib import Path
-    from mamba_hil import run_folder
+    from mamba_hil.run_log import run_folder
     disk = Path(sys.argv[1])
     kept, bare = disk / "kept", disk / "bare"
     kept.mkdir(); bare.mkdir()

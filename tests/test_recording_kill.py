@@ -18,9 +18,9 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from mamba_core.config import load_mission
-from mamba_hil import log_channels as ch
-from mamba_hil import runlog
-from mamba_hil.log_writer import WRITER_MODULE, own_process_by_default
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_reader
+from mamba_hil.run_log.log_writer import WRITER_MODULE, own_process_by_default
 from support.run_support import cli, free_port, private_scenario, wait_for_state, wait_until_complete
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 CHILD = textwrap.dedent(
     """
     import os, signal, sys
-    from mamba_hil.recording import RunRecorder
+    from mamba_hil.run_log.recording import RunRecorder
     rec = RunRecorder(sys.argv[1], flush_interval_s=0.5)
     rec.flush_if_due(0.0)
     for k in range(70):
@@ -51,7 +51,7 @@ def test_sigkill_after_a_flush_leaves_every_flushed_message_readable(tmp_path):
     proc = subprocess.run([sys.executable, "-c", CHILD, str(path)], cwd=REPO, capture_output=True, timeout=60)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
 
-    log = runlog.load(path)
+    log = log_reader.load(path)
     assert not log.complete
     assert log.count(ch.CONTROL) == 50 and log.count(ch.JOINT_REFS) == 50
     assert [m["t"] for m in log.channel(ch.CONTROL)] == [0.02 * k for k in range(50)]
@@ -115,7 +115,7 @@ def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(sh
     """``mamba-hil run --with-sim`` killed when its log on disk is oldest: as soon as the file has not
     grown for CLAIMED_LOSS_S + 0.1 s (a recorder that keeps its promise has flushed again by then), or after WATCH_S.
 
-    The daemon alone killed: its log writer (mamba_hil.log_writer, a process of its own) writes what it was
+    The daemon alone killed: its log writer (mamba_hil.run_log.log_writer, a process of its own) writes what it was
     handed, a tick's records at the end of each tick, and completes the file. The whole process group
     killed (the writer too): the file holds what was last flushed. The kill time is taken just before the
     signal, on the log's clock (Unix time: the MCAP's log_time); the time the scheduler kept the control
@@ -132,7 +132,7 @@ def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(sh
     try:
         run_dir = wait_for_state(tmp_path, "running", proc)
         writer = log_writer_pid(proc.pid) if own_process_by_default() else None
-        mcap = run_dir / runlog.LOG_NAME
+        mcap = run_dir / log_reader.LOG_NAME
         size, grew = mcap.stat().st_size, time.time()
         waits: list[tuple[float, float]] = []  # (time, run-queue wait so far of the loop and the writer)
 
@@ -160,7 +160,7 @@ def test_sigkill_of_the_daemon_loses_at_most_the_flush_interval_and_two_ticks(sh
     if killed == "daemon":
         assert wait_until_complete(run_dir).complete, "the log writer did not complete the file"
     else:
-        assert not runlog.load(run_dir).complete
+        assert not log_reader.load(run_dir).complete
     last_ref = last_log_time_s(mcap, ch.JOINT_REFS)
     lost_s = killed_at - last_ref
     # The scheduler's share: the control loop's run-queue wait (and the writer's, when the file is the flushed

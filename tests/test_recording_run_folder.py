@@ -11,8 +11,8 @@ import pytest
 import yaml
 
 from mamba_core.config import CONFIG_DIR, DEFAULT_SCENARIO, LabConfig, RobotConfig, ScenarioConfig, load_mission
-from mamba_hil import log_channels as ch
-from mamba_hil import run_folder
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import run_folder
 
 NOW = datetime(2026, 12, 12, 18, 3, 5)
 

@@ -43,7 +43,7 @@ PLACEMENT = """
 import json, os, sys
 from mamba_hil import rt_process
 from mamba_hil.live_view import LiveView
-from mamba_hil.log_writer import LogWriter
+from mamba_hil.run_log.log_writer import LogWriter
 allowed = sorted(os.sched_getaffinity(0))
 rt_process.reserve_cpu_for_loop(allowed[0])
 view = LiveView(port=0)

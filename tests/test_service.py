@@ -11,7 +11,7 @@ import threading
 
 import pytest
 
-from mamba_hil.service_log import RepeatBackoff
+from mamba_hil.run_log.service_log import RepeatBackoff
 from mamba_hil.service_notify import ServiceNotifier
 from mamba_vocabulary import ExitCode
 from support.run_support import DAEMON_PROCESSES, cli, free_port
@@ -105,7 +105,7 @@ def test_an_unreachable_qtm_is_logged_ever_more_rarely_through_the_real_loggers(
     import io
 
     from drivers.qtm_connect import connect
-    from mamba_hil import service_log
+    from mamba_hil.run_log import service_log
 
     stream = io.StringIO()
     monkeypatch.setattr(service_log.sys, "stderr", stream)

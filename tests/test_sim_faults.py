@@ -21,7 +21,7 @@ import yaml
 
 from mamba_core.config import CONFIG_DIR, Mission, load_mission
 from mamba_core.config.scenario import SimFault
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 from mamba_hil.runners.fault_campaign import with_faults
 from mamba_hil.runners.lockstep import field_run
 from mamba_vocabulary import ExitCode, FaultKind, StopReason
@@ -102,7 +102,7 @@ class Rehearsed:
 
     mission: Mission
     fault: SimFault
-    log: runlog.RunLog
+    log: log_reader.RunLog
     summary: dict
     exit_code: int  # the run's exit status (lockstep: the one demo would exit with)
     t_fault: float  # the run's time when the simulated robot applied the fault (lockstep: its at_s)
@@ -344,7 +344,7 @@ def rehearse(tmp_path, kind: K, duration_s: float = DURATION_S, **fault) -> Rehe
     m = load_mission(CONFIG_DIR / "scenarios" / "fig7.yaml")
     mission = with_faults(m.with_scenario(m.scenario.model_copy(update={"duration_s": duration_s})), entry)
     result = asyncio.run(field_run(mission, tmp_path, figures=False))  # no check looks at a figure
-    return Rehearsed(mission, entry, runlog.load(result.run_dir), result.summary,
+    return Rehearsed(mission, entry, log_reader.load(result.run_dir), result.summary,
                      result.summary["outcome"]["exit_code"], AT_S)
 
 
@@ -418,7 +418,7 @@ STOP_RAMP_S = 0.3
 REAL_TIME_SLACK_S = 0.1  # Rehearsed.slack_s in real time: 5 ticks
 # One worker runs them (the module's fixture once), in turn; they share no port or file with other tests.
 REHEARSALS_IN_REAL_TIME = pytest.mark.xdist_group("sim-fault-rehearsals")
-# the daemon's log lines as its driving ends: a stop begins, or the run aborts (mamba_hil.run_events)
+# the daemon's log lines as its driving ends: a stop begins, or the run aborts (mamba_hil.run_log.run_events)
 DRIVING_ENDED = ("state running -> ", "run ended: ")
 RUN_TIMEOUT_S = 120.0
 
@@ -466,7 +466,7 @@ def _collect(run: _Launched) -> Rehearsed:
     run_dirs = list(run.runs.iterdir()) if run.runs.is_dir() else []
     assert len(run_dirs) == 1, (f"{run.kind}: exit {run.proc.returncode}, run folders {run_dirs}", err)
     (run_dir,) = run_dirs
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     assert log.complete, err
     assert not list(run_dir.glob("*.png")), err  # --no-figures
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -21,7 +21,7 @@ import yaml
 
 from drivers.zenoh_link import CommandRequest, ZenohLink
 from drivers.zenoh_settings import SessionSpec
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 from mamba_vocabulary import ExitCode
 from mamba_vocabulary.samples import PoseSample
 from support.run_support import DAEMON_PROCESSES, cli, private_scenario, stop, wait_for_state
@@ -204,7 +204,7 @@ def protected_daemon(remote_netns, tmp_path):
 
 def _states(runs: Path) -> list[str]:
     (run_dir,) = runs.glob("*/")
-    return [m["state"] for m in runlog.load(run_dir).channel("/state")]
+    return [m["state"] for m in log_reader.load(run_dir).channel("/state")]
 
 
 def test_from_another_address_only_the_authenticated_commander_starts_the_run(protected_daemon):

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 import foxglove.layouts as fl  # noqa: E402
 
 from mamba_hil import foxglove_view as fv  # noqa: E402
-from mamba_hil import log_channels as ch  # noqa: E402
+from mamba_hil.run_log import log_channels as ch  # noqa: E402
 
 LAYOUT_PATH = ROOT / "config" / "foxglove" / "mamba-hil.json"
 JOINTS_SHOWN = (0, 4, 8)  # joints 1, 5 and 9 (tail first): the reference against the measured angle

@@ -380,7 +380,7 @@ ABORTING_FAULTS = frozenset({FaultKind.LEAK})  # by default water in a module ab
 
 # What a module fault leads to: an orderly stop (gait winds down) or an abort (zero at once). One key
 # per module fault of the vocabulary, ``other`` for a fault bit a newer firmware may add, and ``log_lost``
-# for the run log that can no longer be written (mamba_hil.log_writer: a full disk, its writer gone).
+# for the run log that can no longer be written (mamba_hil.run_log.log_writer: a full disk, its writer gone).
 if TYPE_CHECKING:  # the fields are made from the vocabulary below: to a type checker, every one a Response
     class FaultResponse(StrictModel):
         def __getattr__(self, name: str) -> Response: ...

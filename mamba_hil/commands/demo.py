@@ -14,7 +14,8 @@ from typing import Any
 from tqdm import tqdm
 
 from mamba_core.config import DEFAULT_SCENARIO, load_mission
-from mamba_hil import live_view, run_folder, service_log
+from mamba_hil import live_view
+from mamba_hil.run_log import run_folder, service_log
 from mamba_hil.startup import check_writable_dir
 from mamba_hil.stop_signals import STOP_SIGNALS
 from mamba_hil.summary import format_outcome, format_summary

@@ -19,9 +19,10 @@ from drivers.zenoh_link import ZenohLink, ZenohLinkError
 from drivers.zenoh_settings import SessionSpec
 from mamba_core.config import LabConfig, load_lab
 from mamba_core.driver_specs import qtm_driver_spec
-from mamba_hil import live_view, service_log
-from mamba_hil import log_channels as ch
+from mamba_hil import live_view
 from mamba_hil.arguments import RUN_SECONDS
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import service_log
 from mamba_hil.stop_signals import STOP_SIGNALS
 from mamba_hil.timebase import TimeBase
 from mamba_hil.zenoh_session import check_lab

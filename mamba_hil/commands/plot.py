@@ -11,8 +11,8 @@ from pathlib import Path
 
 from mcap.exceptions import InvalidMagic, McapError
 
-from mamba_hil import log_channels as ch
-from mamba_hil import runlog
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_reader
 from mamba_hil.startup import check_writable_dir
 from mamba_vocabulary import ExitCode
 
@@ -32,14 +32,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out is not None:
         check_writable_dir(args.out, "the figures", "--out")
-    path = runlog.log_path(args.run_dir)
+    path = log_reader.log_path(args.run_dir)
     try:
-        log = runlog.load(path, ch.FIGURE_CHANNELS)
+        log = log_reader.load(path, ch.FIGURE_CHANNELS)
     except FileNotFoundError:
         return _refuse(f"no run log at {path}")
     except InvalidMagic:
         return _refuse(f"{path} is not an MCAP file")
-    except runlog.UnreadableLog as exc:
+    except log_reader.UnreadableLog as exc:
         return _refuse(f"not read: {exc}")
     except (OSError, McapError) as exc:
         return _refuse(f"cannot read {path}: {exc}")

@@ -9,9 +9,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from mamba_core.config import Mission
-from mamba_hil import live_view, rt_process, run_folder, service_log
+from mamba_hil import live_view, rt_process
 from mamba_hil.arguments import integer
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
+from mamba_hil.run_log import run_folder, service_log
 from mamba_hil.runners.daemon import DaemonResult, RealTimeOptions, run_daemon
 from mamba_hil.startup import (
     StartupError,
@@ -72,7 +73,7 @@ async def run_with_sim(mission: Mission, runs_dir: Path | None, persist: bool,
     simulated robot computed it, with the robot's own time as ``sim_t`` (the clock of ``sim.faults``).
     """
     from mamba_core.driver_specs import inprocess_pair
-    from mamba_hil import log_channels as ch
+    from mamba_hil.run_log import log_channels as ch
     from mamba_hil.runners.sim import run_sim
 
     runs: list[DaemonCore] = []  # the daemon's run in progress, last

@@ -6,9 +6,10 @@ import argparse
 import asyncio
 
 from mamba_core.config import Mission
-from mamba_hil import live_view, service_log
+from mamba_hil import live_view
 from mamba_hil.arguments import RUN_SECONDS
 from mamba_hil.commands.common import add_config_arguments, mission_from_args
+from mamba_hil.run_log import service_log
 from mamba_hil.startup import StartupError, can_unavailable, check_resolvable, port_unavailable
 
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from mamba_core.config import Mission
 from mamba_core.config.scenario import SimFault
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 from mamba_hil.runners.dynamic import run_closed_loop
 from mamba_hil.runners.lockstep import field_run
 from mamba_hil.sweep.cluster import dask_client
@@ -138,7 +138,7 @@ def expected_outcome(fault: SimFault, mission: Mission) -> Expectation:
     return Expectation(state, delay + 2 * status_period, frozenset({reported}))
 
 
-def observe(log: runlog.RunLog, fault: SimFault) -> tuple[str, float | None]:
+def observe(log: log_reader.RunLog, fault: SimFault) -> tuple[str, float | None]:
     """The first reaction after the fault, and its delay (measured from the last valid pose for pose faults)."""
     # StopReason(value) is a lookup by value: mypy takes the members' __new__ (value, exit_code, ...) for its
     # signature
@@ -192,7 +192,7 @@ def fault_window(mission: Mission) -> tuple[float, float]:
     return start, end
 
 
-def _mode_at(log: runlog.RunLog, t: float) -> int | None:
+def _mode_at(log: log_reader.RunLog, t: float) -> int | None:
     return next((m["mode"] for m in reversed(log.channel("/guidance")) if m["t"] <= t), None)
 
 
@@ -200,7 +200,7 @@ def run_one(mission: Mission, seed: int, window: tuple[float, float]) -> RunOutc
     fault = draw_fault(seed, mission, *window)
     with tempfile.TemporaryDirectory(prefix="mamba-hil-fault-") as runs:
         result = asyncio.run(field_run(with_faults(mission, fault), Path(runs), figures=False))
-        log = runlog.load(result.run_dir)
+        log = log_reader.load(result.run_dir)
     mode = _mode_at(log, fault.at_s)
     expected = expected_outcome(fault, mission)
     observed, delay = observe(log, fault)

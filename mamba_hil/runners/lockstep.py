@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mamba_core.config import Mission
-from mamba_hil import log_channels as ch
 from mamba_hil.control_logic import run_time_limit_s
+from mamba_hil.run_log import log_channels as ch
 from mamba_hil.runners.run_loop import Tick, drive
 from mamba_hil.runners.session import DaemonCore
 from mamba_hil.runners.true_course import TrueCourse

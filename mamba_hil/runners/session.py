@@ -3,10 +3,10 @@
 The real-time runner (:mod:`mamba_hil.runners.daemon`) ticks it on the monotonic clock; the lockstep demo
 ticks it on the simulated clock. Either way the same code talks to the same drivers.
 
-A run whose log is lost (a full disk, its writer gone: :attr:`mamba_hil.log_writer.LogWriter.failure`) is not
+A run whose log is lost (a full disk, its writer gone: :attr:`mamba_hil.run_log.log_writer.LogWriter.failure`) is not
 driven on blind: the loss is a fault with ``control.fault_response.log_lost`` (stop by default). What
 cannot be written at the end (the summary, the figures, the CAN capture) is one line in the service log
-each; the summary keeps room on the disk from the run's start (:func:`mamba_hil.run_folder.reserve_summary`).
+each; the summary keeps room on the disk from the run's start (:func:`mamba_hil.run_log.run_folder.reserve_summary`).
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ import numpy as np
 
 from drivers.can_capture import FrameLog
 from mamba_core.config import Mission
-from mamba_hil import log_channels as ch
-from mamba_hil import run_folder
 from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
-from mamba_hil.log_writer import BatchSink, LogWriter
-from mamba_hil.run_outputs import HeldOutputs, Observer, RunOutputs
-from mamba_hil.runners import log_process
+from mamba_hil.processes import log_process
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import run_folder
+from mamba_hil.run_log.log_writer import BatchSink, LogWriter
+from mamba_hil.run_log.run_outputs import HeldOutputs, Observer, RunOutputs
 from mamba_hil.startup import StartupError
 from mamba_hil.timebase import TimeBase
 from mamba_vocabulary import FaultKind

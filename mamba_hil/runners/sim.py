@@ -16,8 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from mamba_core.config import Mission
-from mamba_hil import log_channels as ch
 from mamba_hil.precise_sleep import sleep_until
+from mamba_hil.run_log import log_channels as ch
 from mamba_hil.stop_signals import STOP_SIGNALS
 from sim_plant.simulated_robot import SimulatedRobot
 

@@ -35,7 +35,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from mamba_hil import runlog  # noqa: E402
+from mamba_hil.run_log import log_reader  # noqa: E402
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lockstep_digests.json"
 SUMMARY = "summary.json"
@@ -61,7 +61,7 @@ def _strip(message: dict[str, Any], ignored: frozenset[str], prefix: str = "") -
 def normalised(run_dir: Path) -> dict[str, list[dict[str, Any]]]:
     """The run's messages per channel (and the summary, as the one message of ``summary.json``),
     without the ignored fields."""
-    log = runlog.load(run_dir)
+    log = log_reader.load(run_dir)
     if not log.complete or log.undecodable:
         raise ValueError(f"{run_dir}: log incomplete or undecodable")
     channels = {name: msgs for name, msgs in log.messages.items()}
@@ -128,7 +128,7 @@ def _same(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:
 
 
 def scenario_of(run_dir: Path) -> str:
-    return runlog.load(run_dir, {"/mission"}).mission["scenario"]
+    return log_reader.load(run_dir, {"/mission"}).mission["scenario"]
 
 
 def load_fixture() -> dict[str, Any]:

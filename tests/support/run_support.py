@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from mamba_core.config import CONFIG_DIR
-from mamba_hil import runlog
+from mamba_hil.run_log import log_reader
 
 STARTUP_TIMEOUT_S = 120.0
 # The daemon and the simulator listen on fixed ports by default (zenoh on tcp/127.0.0.1:7447, so that ctl
@@ -121,7 +121,7 @@ def logged_states(run_dir: Path) -> list[str]:
     """The states in a run's (flushed, not yet closed) log; none while the log writer has not written its
     first chunk (the run folder exists a moment before its run.mcap)."""
     try:
-        return [m["state"] for m in runlog.load(run_dir).channel("/state")]
+        return [m["state"] for m in log_reader.load(run_dir).channel("/state")]
     except Exception:  # noqa: BLE001 - not on disk yet, or its first chunk incomplete
         return []
 
@@ -176,7 +176,7 @@ def run_start_unix_s(run_dir: Path) -> float:
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
 
-    with open(Path(run_dir) / runlog.LOG_NAME, "rb") as f:
+    with open(Path(run_dir) / log_reader.LOG_NAME, "rb") as f:
         for record in StreamReader(f).records:
             if isinstance(record, Message):
                 try:
@@ -188,10 +188,10 @@ def run_start_unix_s(run_dir: Path) -> float:
     raise ValueError(f"{run_dir}: no message yet")
 
 
-def wait_until_complete(run_dir: Path, timeout_s: float = 30.0) -> runlog.RunLog:
-    """The run's log once its writer (mamba_hil.log_writer, a process of its own, which outlives a killed
+def wait_until_complete(run_dir: Path, timeout_s: float = 30.0) -> log_reader.RunLog:
+    """The run's log once its writer (mamba_hil.run_log.log_writer, a process of its own, which outlives a killed
     daemon) has completed it, or as it is at the timeout."""
     deadline = time.monotonic() + timeout_s
-    while not (log := runlog.load(run_dir)).complete and time.monotonic() < deadline:
+    while not (log := log_reader.load(run_dir)).complete and time.monotonic() < deadline:
         time.sleep(0.05)
     return log

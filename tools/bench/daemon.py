@@ -58,7 +58,10 @@ def calibration() -> float:
 # ----- one run, in the code tree this process imports (a child of main) --------------------------------
 
 def lockstep_once(scenario: Path, profile: Path | None) -> dict:
-    from mamba_core.config import load_mission
+    try:
+        from mamba_core.config import load_mission
+    except ImportError:  # a baseline tree from before the core package (issue 25)
+        from mamba_hil.config import load_mission
     try:
         from mamba_hil.runners.lockstep import field_run
     except ImportError:  # a baseline tree from before the runners moved (issue 16)

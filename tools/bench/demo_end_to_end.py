@@ -29,8 +29,12 @@ import daemon
 PHASES = r"""
 import asyncio, json, sys, time
 t0 = time.perf_counter()
-from mamba_core.config import load_mission
-from mamba_hil.log_writer import LogWriter
+try:
+    from mamba_core.config import load_mission
+    from mamba_hil.run_log.log_writer import LogWriter
+except ImportError:  # a tree from before the core and the run log's packages (issue 25)
+    from mamba_hil.config import load_mission
+    from mamba_hil.log_writer import LogWriter
 from mamba_hil.runners import lockstep
 imported = time.perf_counter()
 marks = {}

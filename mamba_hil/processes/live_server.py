@@ -1,8 +1,8 @@
-"""The live view's process: ``python -m mamba_hil.live_server HOST PORT NAME``, started by
+"""The live view's process: ``python -m mamba_hil.processes.live_server HOST PORT NAME``, started by
 :class:`mamba_hil.live_view.LiveView`.
 
 A Foxglove WebSocket server (foxglove-sdk) with the run's channels, fed on its standard input with the
-batches of :mod:`mamba_hil.log_pipe`, the records the log writer gets: each goes out as it is (the
+batches of :mod:`mamba_hil.run_log.log_pipe`, the records the log writer gets: each goes out as it is (the
 project's channels, JSON with their JSON Schemas) and with its Foxglove view (:mod:`mamba_hil.foxglove_view`).
 Runs come and go (``Op.START``); the server stays, and so do its viewers. Viewers connect to its front
 (:mod:`mamba_hil.live_front`: the limits, both subprotocols, the latched channels), which relays to
@@ -28,11 +28,11 @@ import foxglove
 import orjson
 from foxglove import channels as fox_channels
 
-from mamba_hil import log_channels, log_pipe, service_log
 from mamba_hil.foxglove_view import LOG as LOG_TOPIC
 from mamba_hil.foxglove_view import SCHEMAS, FoxgloveView
 from mamba_hil.live_front import Front
-from mamba_hil.log_pipe import Op
+from mamba_hil.run_log import log_channels, log_pipe, service_log
+from mamba_hil.run_log.log_pipe import Op
 from mamba_hil.timebase import epoch_ns
 
 LOG = logging.getLogger("mamba_hil.live_view")

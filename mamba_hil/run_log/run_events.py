@@ -10,8 +10,8 @@ import logging
 from dataclasses import dataclass
 from typing import Any
 
-from mamba_hil import log_channels as ch
 from mamba_hil.guidance import OBSTACLE_AVOIDANCE
+from mamba_hil.run_log import log_channels as ch
 
 # A fault's severity (control.fault_response or a warning/info) -> logging level.
 _FAULT_LEVEL = {"info": logging.INFO, "warning": logging.WARNING, "stop": logging.ERROR, "abort": logging.CRITICAL}

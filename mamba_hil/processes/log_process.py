@@ -1,5 +1,5 @@
-"""The run log's writer process: ``python -m mamba_hil.runners.log_process PATH START_EPOCH_NS``, started by
-:class:`mamba_hil.log_writer.LogWriter`, which feeds it on its standard input and reads its reports on its
+"""The run log's writer process: ``python -m mamba_hil.processes.log_process PATH START_EPOCH_NS``, started by
+:class:`mamba_hil.run_log.log_writer.LogWriter`, which feeds it on its standard input and reads its reports on its
 standard output.
 
 Besides the run's files it draws the run's figures (:mod:`mamba_hil.plots`) from the messages it kept as it
@@ -20,9 +20,9 @@ import threading
 from typing import NoReturn
 
 from drivers.can_capture import FrameLog
-from mamba_hil import log_channels as ch
-from mamba_hil.log_writer import NO_FIGURES_FLAG, serve
-from mamba_hil.runlog import RunLog
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log.log_reader import RunLog
+from mamba_hil.run_log.log_writer import NO_FIGURES_FLAG, serve
 
 
 def _prepare_figures() -> None:
@@ -33,10 +33,11 @@ def _prepare_figures() -> None:
 
 def draw_figures(run_dir: str, log: RunLog | None = None, processes: int = 1) -> list[str]:
     """The run's figures, drawn into its folder from ``log``, or else from its completed file."""
-    from mamba_hil import plots, runlog  # matplotlib: only where figures are drawn
+    from mamba_hil import plots  # matplotlib: only where figures are drawn
+    from mamba_hil.run_log import log_reader  # matplotlib: only where figures are drawn
 
     if log is None:
-        log = runlog.load(run_dir, ch.FIGURE_CHANNELS)
+        log = log_reader.load(run_dir, ch.FIGURE_CHANNELS)
     return [str(p) for p in plots.save_figures(log, run_dir, processes)]
 
 

@@ -2,8 +2,8 @@
 
 :class:`LogWriter` has the recorder's surface (``write``, ``flush_if_due``, ``close``, ``counts``,
 ``rejected``). It checks every message against its channel's schema and encodes it at once, so the
-caller learns at once whether a message was refused, as with :class:`mamba_hil.recording.RunRecorder`.
-The encoded records go, a tick's worth at a time, through a pipe to ``python -m mamba_hil.runners.log_process``
+caller learns at once whether a message was refused, as with :class:`mamba_hil.run_log.recording.RunRecorder`.
+The encoded records go, a tick's worth at a time, through a pipe to ``python -m mamba_hil.processes.log_process``
 on the machine's other core. That process owns the MCAP file: it writes the records, derives and
 writes their Foxglove view (:class:`mamba_hil.foxglove_view.FoxgloveView`), puts complete chunks on
 disk when told to flush, and completes the file at the end.
@@ -11,7 +11,7 @@ disk when told to flush, and completes the file at the end.
 The run's CAN capture can go the same way (:meth:`LogWriter.open_can_log`, :meth:`LogWriter.add_can_frames`):
 the frames an in-process bus carried, written into ``can.log`` by the writer with python-can's Logger
 (``drivers.can_capture.FrameLog``, given to :func:`serve` by the writer's entry point
-``mamba_hil.runners.log_process``, the application layer, which may use the drivers).
+``mamba_hil.processes.log_process``, the application layer, which may use the drivers).
 
 On one core the writer's code runs in the run's process instead (:func:`own_process_by_default`): the
 same file, the old costs, and a kill loses what the recorder's flush interval says.
@@ -47,13 +47,14 @@ from typing import Any, BinaryIO, Protocol
 
 import orjson
 
-from mamba_hil import __version__, log_pipe, rt_process, run_folder
-from mamba_hil import log_channels as ch
+from mamba_hil import __version__, rt_process
 from mamba_hil.foxglove_view import SCHEMAS as FOXGLOVE_SCHEMAS
 from mamba_hil.foxglove_view import FoxgloveView
-from mamba_hil.log_pipe import Op
-from mamba_hil.recording import FLUSH_INTERVAL_S, CheckedChannels, RunRecorder
-from mamba_hil.runlog import RunLog
+from mamba_hil.run_log import log_channels as ch
+from mamba_hil.run_log import log_pipe, run_folder
+from mamba_hil.run_log.log_pipe import Op
+from mamba_hil.run_log.log_reader import RunLog
+from mamba_hil.run_log.recording import FLUSH_INTERVAL_S, CheckedChannels, RunRecorder
 
 LOG = logging.getLogger(__name__)
 PIPE_BYTES = 1 << 20  # the pipe's capacity (Linux's default maximum): seconds of records while the writer starts
@@ -62,7 +63,7 @@ WRITER_END_S = 1.0  # how long a writer whose pipe broke is given to end (it is 
 KEPT_MESSAGES_MAX = 100_000  # decoded messages kept for the figures (~80 MB; fig7's run: 12,600)
 
 
-WRITER_MODULE = "mamba_hil.runners.log_process"  # the writer's entry point (python -m)
+WRITER_MODULE = "mamba_hil.processes.log_process"  # the writer's entry point (python -m)
 NO_FIGURES_FLAG = "--no-figures"  # the writer's process draws no figures
 
 
@@ -156,7 +157,7 @@ class LogFile:
             self._kept[channel].append(message)
 
     def kept_log(self) -> RunLog | None:
-        """The kept channels as :func:`mamba_hil.runlog.load` would read them from the completed file;
+        """The kept channels as :func:`mamba_hil.run_log.log_reader.load` would read them from the completed file;
         None if the copy was dropped."""
         if self._kept is None:
             return None
@@ -329,7 +330,7 @@ class LogWriter(CheckedChannels):
     A log that is lost (a file that cannot be written, a writer that died) is reported once in the
     service log, and :attr:`failure` says why in one line; what the run then does is its own choice.
     ``frame_log`` and ``draw_figures`` serve the in-process mode as they serve the writer's process
-    (:mod:`mamba_hil.runners.log_process` gives both); without ``draw_figures`` the run draws no
+    (:mod:`mamba_hil.processes.log_process` gives both); without ``draw_figures`` the run draws no
     figures in either mode, and the writer's process neither loads matplotlib nor keeps the figures'
     messages (a campaign's runs: ``mamba-hil plot RUN_DIR`` draws them later). ``mirror`` (the live
     view) is told of the run's start, then handed every batch the writer gets.

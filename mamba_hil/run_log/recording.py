@@ -21,8 +21,9 @@ import numpy as np
 import orjson
 from mcap.writer import CompressionType, Writer
 
-from mamba_hil import foxglove_view, log_channels
-from mamba_hil.log_channels import FAULTS
+from mamba_hil import foxglove_view
+from mamba_hil.run_log import log_channels
+from mamba_hil.run_log.log_channels import FAULTS
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS, epoch_ns
 from mamba_vocabulary import FaultKind
 
@@ -124,7 +125,7 @@ class CheckedChannels:
 
 
 class RunRecorder(CheckedChannels):
-    """Writes the channels of :mod:`mamba_hil.log_channels` into ``path``, in this process.
+    """Writes the channels of :mod:`mamba_hil.run_log.log_channels` into ``path``, in this process.
 
     Messages carry the run's control time ``t`` (s); each record's ``log_time`` is the Unix time
     ``start_epoch_ns + t`` (:class:`mamba_hil.timebase.TimeBase`), so Foxglove shows the run's date.

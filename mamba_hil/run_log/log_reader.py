@@ -10,7 +10,7 @@ checked), a record above :data:`RECORD_MAX_BYTES`, a chunk that says it expands 
 :data:`CHUNK_MAX_BYTES` (the chunk record says so before it is decompressed; it is decompressed with
 that bound, a chunk that expands beyond what it said is corrupt), chunks that expand to more than
 :data:`EXPANSION_MAX` times the file, kept messages beyond :data:`KEPT_COST_MAX_BYTES`, or a kept message
-that does not fit its channel's schema (:func:`mamba_hil.log_channels.schema_error`).
+that does not fit its channel's schema (:func:`mamba_hil.run_log.log_channels.schema_error`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np
 import zstandard
 from mcap.exceptions import InvalidMagic, McapError
 
-from mamba_hil import log_channels
+from mamba_hil.run_log import log_channels
 
 LOG_NAME = "run.mcap"
 
@@ -128,7 +128,7 @@ def log_path(run_dir_or_mcap: Path | str) -> Path:
 
 
 def load(run_dir_or_mcap: Path | str, channels: Collection[str] | None = None) -> RunLog:
-    """Read a run log's own channels (:data:`mamba_hil.log_channels.CHANNELS`, or only ``channels``:
+    """Read a run log's own channels (:data:`mamba_hil.run_log.log_channels.CHANNELS`, or only ``channels``:
     the others, e.g. the Foxglove view, are not decoded) and its metadata. Raises FileNotFoundError (or
     another OSError), InvalidMagic if the file is not MCAP, or UnreadableLog (see the module's
     docstring), which is an McapError, as is a file without even an MCAP header (killed before its first

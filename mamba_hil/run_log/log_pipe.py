@@ -1,8 +1,8 @@
 """A run's log records on a pipe: the operations and their framing, one definition for both ends.
 
 The run's process sends a tick's operations at a time, as one batch: its length, then the pickled list.
-Two processes read them: the log writer's (:mod:`mamba_hil.log_writer`), which writes the run's files,
-and the live view's (:mod:`mamba_hil.live_server`), which streams the same records to Foxglove.
+Two processes read them: the log writer's (:mod:`mamba_hil.run_log.log_writer`), which writes the run's files,
+and the live view's (:mod:`mamba_hil.processes.live_server`), which streams the same records to Foxglove.
 """
 
 from __future__ import annotations

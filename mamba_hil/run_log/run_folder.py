@@ -1,7 +1,7 @@
 """The run folder: one timestamped directory per run, with the resolved config and the summary.
 
 A folder holds ``config.yaml`` (everything the run used, every default filled in), ``run.mcap``
-(:mod:`mamba_hil.recording`), ``can.log`` (every frame on the joint bus, candump -L format),
+(:mod:`mamba_hil.run_log.recording`), ``can.log`` (every frame on the joint bus, candump -L format),
 ``summary.json`` and the plots (:mod:`mamba_hil.plots`).
 
 A disk that fills during a run still gets the run's summary: :func:`reserve_summary` takes room for it at
@@ -25,7 +25,7 @@ import numpy as np
 import yaml
 
 from mamba_core.config import Mission
-from mamba_hil.runlog import LOG_NAME
+from mamba_hil.run_log.log_reader import LOG_NAME
 
 CONFIG_NAME = "config.yaml"
 CAN_LOG_NAME = "can.log"

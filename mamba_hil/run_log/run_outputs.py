@@ -1,4 +1,4 @@
-"""Where every message of a run goes: the run log (:class:`mamba_hil.log_writer.LogWriter`: the
+"""Where every message of a run goes: the run log (:class:`mamba_hil.run_log.log_writer.LogWriter`: the
 project's channels and their Foxglove view, written by a process of its own), the service log
 (journald) and any live observers (the Foxglove live view).
 
@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
-from mamba_hil import run_events
-from mamba_hil.log_writer import LogWriter
+from mamba_hil.run_log import run_events
+from mamba_hil.run_log.log_writer import LogWriter
 
 LOG = logging.getLogger("mamba_hil.run")
 
