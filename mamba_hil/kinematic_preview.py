@@ -16,7 +16,7 @@ import numpy as np
 
 from mamba_core.config import Mission
 from mamba_hil.angles import unwrap_near
-from mamba_hil.guidance_chain import ControlStep, GuidanceController
+from mamba_hil.guidance_controller import ControlStep, GuidanceController
 from mamba_hil.obstacles import any_moving, known_states
 from mamba_hil.summary import RunSummary
 

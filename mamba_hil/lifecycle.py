@@ -17,7 +17,7 @@ _ALLOWED: dict[State, frozenset[State]] = {
 }
 
 # Each state in an operator's words, and what can be done there (the commands the control loop takes
-# in it: :meth:`mamba_hil.control_logic.ControlLoop.command`); "idle" is a daemon between runs.
+# in it: :meth:`mamba_hil.control_loop.ControlLoop.command`); "idle" is a daemon between runs.
 _STATE_WORDS: dict[str, str] = {
     State.CONFIGURE: "the daemon is still configuring",
     State.WAIT: "the daemon is waiting for valid poses and every joint module (it arms itself once they report)",

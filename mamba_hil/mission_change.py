@@ -2,7 +2,7 @@
 
 ``mamba-hil ctl mission`` sends a :class:`MissionChange` (the scenario's ``path`` section and/or its
 ``obstacles`` list, as a scenario file gives them) over zenoh; the daemon's loop
-(:meth:`mamba_hil.control_logic.ControlLoop.request_mission`) judges it here as strictly as a config file
+(:meth:`mamba_hil.control_loop.ControlLoop.request_mission`) judges it here as strictly as a config file
 (:func:`changed_mission`: the scenario's own validation, every bound and count, r_o resolved, the lab's
 obstacle bodies bound, one line naming the field), keeps it pending until a safe point (never inside Mode 2:
 the avoidance under way ends first), checks it once more there against where the robot and the obstacles

@@ -1,6 +1,6 @@
 """What the guidance knows of each obstacle at one moment: where it is, how it moves, whether it is lost.
 
-The guidance (:mod:`mamba_hil.guidance_chain`) and the run summaries take the obstacles as a sequence of
+The guidance (:mod:`mamba_hil.guidance_controller`) and the run summaries take the obstacles as a sequence of
 :class:`ObstacleState`, in the mission's order. Where they come from is the caller's business: the
 scenario's tracks (:func:`known_states`: the kinematic and dynamic runners move their obstacles directly,
 and a daemon without obstacle bodies knows the scenario's motion on its own clock), or the motion-capture

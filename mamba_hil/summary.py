@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mamba_core.config import Mission, Obstacle
-from mamba_hil.guidance_chain import ControlStep
+from mamba_hil.guidance_controller import ControlStep
 from mamba_hil.obstacles import ObstacleState
 from mamba_hil.path import PolylinePath
 from mamba_vocabulary import ExitCode, Mode, Stop, StopReason

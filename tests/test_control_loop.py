@@ -8,7 +8,7 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, ModuleHealth
 from mamba_hil.gait import lateral_undulation
 from mamba_hil.lifecycle import State
 from mamba_vocabulary.samples import PoseSample

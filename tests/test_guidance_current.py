@@ -15,7 +15,7 @@ from mamba_core.config.loader import Mission
 from mamba_core.config.scenario import CurrentSpec
 from mamba_hil.current import CurrentObserver, IntegralLOS, crab_angle, ilos_offset, ilos_rate
 from mamba_hil.guidance import path_following_velocity
-from mamba_hil.guidance_chain import GuidanceController
+from mamba_hil.guidance_controller import GuidanceController
 from mamba_hil.kinematic_preview import run_kinematic
 from mamba_hil.runners.dynamic import run_closed_loop
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.loader import Mission
-from mamba_hil.guidance_chain import GuidanceController
+from mamba_hil.guidance_controller import GuidanceController
 from mamba_hil.kinematic_preview import run_kinematic
 from mamba_hil.path import SEARCH_WINDOW, PolylinePath
 from mamba_hil.runners.dynamic import run_closed_loop

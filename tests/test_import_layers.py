@@ -58,7 +58,7 @@ def broken_contracts(tree_copy: Path, module: str, imported: str) -> str:
 @pytest.mark.parametrize("module, imported", [
     ("sim_plant/plant.py", "mamba_hil.heading_control"),  # the daemon's logic in the simulator
     ("sim_plant/simulated_robot.py", "mamba_hil.summary"),
-    ("sim_plant/qtm_server.py", "mamba_hil.control_logic"),
+    ("sim_plant/qtm_server.py", "mamba_hil.control_loop"),
     ("mamba_core/config/robot.py", "sim_plant.plant"),  # the core above the simulator
     ("mamba_core/body_geometry.py", "mamba_hil.guidance"),
     ("drivers/qtm_mocap.py", "mamba_core.config"),  # the drivers take their own specs

@@ -12,7 +12,7 @@ from drivers.joint_bus import JointBus
 from drivers.joint_protocol import JointProtocol, Status
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.driver_specs import joint_bus_spec
-from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, ModuleHealth
 from mamba_hil.joint_motion import JointMotionMonitor
 from mamba_hil.lifecycle import State
 from mamba_vocabulary.samples import PoseSample

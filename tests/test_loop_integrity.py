@@ -11,7 +11,7 @@ import pytest
 import test_control_loop
 from mamba_core.body_geometry import estimate_links
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, ModuleHealth
 from mamba_hil.lifecycle import State
 from mamba_hil.pose_judge import HEADING_FLOOR_RAD, POSITION_FLOOR_M, PoseJudge
 from mamba_vocabulary import FaultKind, StopReason

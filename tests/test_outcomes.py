@@ -16,7 +16,7 @@ import yaml
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.scenario import ScenarioConfig
 from mamba_hil.cli import main
-from mamba_hil.guidance_chain import ControlStep
+from mamba_hil.guidance_controller import ControlStep
 from mamba_hil.run_log import log_reader
 from mamba_hil.runners.lockstep import field_run
 from mamba_hil.summary import RunSummary
@@ -58,7 +58,7 @@ def test_a_plant_that_goes_non_finite_stops_the_run_at_once_with_a_named_reason(
 
 def test_figures_skip_non_finite_samples():
     m = load_mission(FIG7)
-    from mamba_hil.guidance_chain import GuidanceController
+    from mamba_hil.guidance_controller import GuidanceController
 
     path = GuidanceController.from_mission(m).path
     summary = RunSummary(path, m.obstacles)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from mamba_core.config import CONFIG_DIR, load_mission
-from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, ModuleHealth
 from mamba_hil.run_log import run_folder
 from mamba_vocabulary import ExitCode, FaultKind, State, StopReason
 from mamba_vocabulary.samples import PoseSample

@@ -14,7 +14,7 @@ from drivers.joint_protocol import FAULT_SIGNALS
 from drivers.wire_json import decode_command
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.scenario import FaultResponse, Response
-from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, ModuleHealth
 from mamba_hil.run_log import log_channels as ch
 from mamba_hil.summary import _PRECEDENCE, judge
 from mamba_vocabulary import Command, ExitCode, FaultKind, State, Stop, StopReason

@@ -143,7 +143,7 @@ def _mission(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.wire_json import CommandRequest as WireCommand
+    from drivers.wire_json import CommandRequest
     from drivers.zenoh_link import ZenohLink, ZenohLinkError
 
     if args.action == "mission" and not (args.path or args.obstacles):
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
                  f"(another program on that port, or another key_prefix than {lab.zenoh.key_prefix!r})")
             return ExitCode.NO_DAEMON
         if request is None:
-            command = link.request_command(WireCommand(Command(args.action), id=uuid.uuid4().hex[:8]), REPLY_TIMEOUT_S)
+            command = link.request_command(CommandRequest(Command(args.action), id=uuid.uuid4().hex[:8]), REPLY_TIMEOUT_S)
             return _replied(command, args.action, where)
         reply = link.request_mission(request, REPLY_TIMEOUT_S)
         answer = _replied(reply, args.action, where)

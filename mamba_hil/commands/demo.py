@@ -72,7 +72,7 @@ class OrderlyStop:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mamba_hil.control_logic import run_time_limit_s
+    from mamba_hil.control_loop import run_time_limit_s
     from mamba_hil.runners.lockstep import field_run
 
     service_log.setup(args.log_level)

@@ -25,7 +25,7 @@ from mamba_hil.startup import (
 from mamba_hil.summary import format_outcome
 
 if TYPE_CHECKING:
-    from mamba_hil.runners.session import DaemonCore
+    from mamba_hil.runners.daemon_core import DaemonCore
 
 LOG = logging.getLogger("mamba_hil.run")
 

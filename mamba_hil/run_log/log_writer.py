@@ -19,7 +19,7 @@ same file, the old costs, and a kill loses what the recorder's flush interval sa
 A file that cannot be written (a full disk, a file-size limit, an I/O error) loses the log: the writer
 says so in one line (:class:`LogLost`) and ends, the file kept as far as it got; :attr:`LogWriter.failure`
 then holds that line, and the run's process treats the loss as a fault (``control.fault_response.log_lost``,
-:mod:`mamba_hil.runners.session`).
+:mod:`mamba_hil.runners.daemon_core`).
 
 What a kill loses: if the run's process dies, even by SIGKILL, the writer reads the end of the pipe,
 writes every record it was sent and completes the file, so the log loses at most the tick in

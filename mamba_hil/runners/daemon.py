@@ -31,8 +31,8 @@ from mamba_core.config import Mission
 from mamba_hil.precise_sleep import sleep_until
 from mamba_hil.rt_process import freeze_heap, use_fifo_scheduler, use_normal_scheduler
 from mamba_hil.run_log import log_channels as ch
+from mamba_hil.runners.daemon_core import DaemonCore
 from mamba_hil.runners.run_loop import Tick, drive, tick_until
-from mamba_hil.runners.session import DaemonCore
 from mamba_hil.service_notify import ServiceNotifier
 from mamba_hil.stop_signals import STOP_SIGNALS
 from mamba_hil.telemetry import TelemetryFeed

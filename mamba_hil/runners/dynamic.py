@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from mamba_core.config import Mission, Obstacle
-from mamba_hil.control_logic import ControlLoop, ModuleHealth, Sink, run_time_limit_s
+from mamba_hil.control_loop import ControlLoop, ModuleHealth, Sink, run_time_limit_s
 from mamba_hil.runners.true_course import TrueCourse
 from mamba_vocabulary.samples import ObstacleFrame, PoseSample
 from sim_plant.batch import BatchPlant

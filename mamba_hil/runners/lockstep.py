@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mamba_core.config import Mission
-from mamba_hil.control_logic import run_time_limit_s
+from mamba_hil.control_loop import run_time_limit_s
 from mamba_hil.run_log import log_channels as ch
+from mamba_hil.runners.daemon_core import DaemonCore
 from mamba_hil.runners.run_loop import Tick, drive
-from mamba_hil.runners.session import DaemonCore
 from mamba_hil.runners.true_course import TrueCourse
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS, TimeBase
 from sim_plant.simulated_robot import SimulatedRobot

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from typing import NamedTuple, Protocol
 
-from mamba_hil.runners.session import DaemonCore
+from mamba_hil.runners.daemon_core import DaemonCore
 
 DRAIN_S = 0.2  # zero references keep going out this long after the run finished
 

@@ -17,8 +17,8 @@ from mamba_hil.summary import RunSummary
 from mamba_vocabulary import Stop, StopReason
 
 if TYPE_CHECKING:
-    from mamba_hil.control_logic import ControlLoop
-    from mamba_hil.guidance_chain import ControlStep
+    from mamba_hil.control_loop import ControlLoop
+    from mamba_hil.guidance_controller import ControlStep
 
 
 class TrueCourse:

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from mamba_core.config import ConfigError, load_lab, load_mission, load_robot
-from mamba_hil.control_logic import ControlLoop, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, ModuleHealth
 from mamba_vocabulary.samples import PoseSample
 
 PREVIEW_S = 5.0  # the preview runs at most this long here; duration_s's own bound is tested apart

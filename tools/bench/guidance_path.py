@@ -18,7 +18,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from mamba_core.config import CONFIG_DIR, load_mission  # noqa: E402
-from mamba_hil.guidance_chain import GuidanceController  # noqa: E402
+from mamba_hil.guidance_controller import GuidanceController  # noqa: E402
 from mamba_hil.path import PolylinePath  # noqa: E402
 
 

@@ -36,7 +36,7 @@ import numpy as np
 from mamba_core.body_geometry import estimate_links
 from mamba_core.config import ConfigError, Mission, ScenarioConfig
 from mamba_hil.gait import clamp_references, lateral_undulation
-from mamba_hil.guidance_chain import ControlStep, GuidanceController
+from mamba_hil.guidance_controller import ControlStep, GuidanceController
 from mamba_hil.joint_motion import JointMotionMonitor
 from mamba_hil.lifecycle import Lifecycle
 from mamba_hil.mission_change import MIN_INTERVAL_S, MissionChange, changed_mission, unsafe_now

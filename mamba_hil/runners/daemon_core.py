@@ -22,7 +22,7 @@ import numpy as np
 
 from drivers.can_capture import FrameLog
 from mamba_core.config import Mission
-from mamba_hil.control_logic import ControlLoop, JointCommand, ModuleHealth
+from mamba_hil.control_loop import ControlLoop, JointCommand, ModuleHealth
 from mamba_hil.processes import log_process
 from mamba_hil.run_log import log_channels as ch
 from mamba_hil.run_log import run_folder
