@@ -32,8 +32,12 @@ import numpy as np
 
 from drivers.joint_bus import JointBus
 from drivers.joint_protocol import JointProtocol, Status
-from mamba_core.config import CONFIG_DIR, load_robot
 from sim_plant.joint_modules import EmulatedModules
+
+try:
+    from mamba_core.config import CONFIG_DIR, load_robot
+except ModuleNotFoundError:  # the code before the core package (issue 25)
+    from mamba_hil.config import CONFIG_DIR, load_robot
 
 ROBOT = load_robot(CONFIG_DIR / "robot" / "mamba.yaml")
 
@@ -43,8 +47,11 @@ def _joint_bus(bus: can.BusABC, clock) -> JointBus:
         return JointBus(ROBOT, bus=bus, clock=clock)
     try:
         from mamba_core.driver_specs import joint_bus_spec
-    except ModuleNotFoundError:  # the code before the QTM driver's spec was built beside CAN's (mamba_hil/can_wiring.py)
-        from mamba_hil.can_wiring import joint_bus_spec
+    except ModuleNotFoundError:
+        try:  # the code before the core package (issue 25)
+            from mamba_hil.driver_specs import joint_bus_spec
+        except ModuleNotFoundError:  # the code before the QTM driver's spec was built beside CAN's (mamba_hil/can_wiring.py)
+            from mamba_hil.can_wiring import joint_bus_spec
 
     return JointBus(joint_bus_spec(ROBOT), bus=bus, clock=clock)
 
