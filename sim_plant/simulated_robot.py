@@ -2,20 +2,19 @@
 QTM server and the scenario's rehearsed faults (``sim.faults``, :mod:`sim_plant.faults`).
 
 Whatever clock drives it (the lockstep field run's simulated one, ``mamba-hil sim`` and
-``mamba-hil run --with-sim`` on the wall clock, the modules-only HIL rig), the robot moves on in
-the same two halves of each moment:
-
-* :meth:`SimulatedRobot.tick_modules` at ``t``: the faults due at ``t`` are applied to the modules
-  (or the bus), then the modules read what the bus brought, command their servos and send status;
-* :meth:`SimulatedRobot.step`: the plant integrates on; each camera capture falling due on the way
-  is taken (with the mocap faults applied) and queued, and :meth:`SimulatedRobot.publish` hands the
-  queued frames to the QTM emulator: at once in lockstep, at the capture's moment in real time.
+``mamba-hil run --with-sim`` on the wall clock, the modules-only HIL rig), the robot moves on in one
+:meth:`SimulatedRobot.step` a moment, advanced by the one run loop (:mod:`mamba_hil.runners.run_loop`):
+the faults due at ``t`` are applied to the modules (or the bus), the modules read what the bus brought,
+command their servos and send status, then the plant integrates on, each camera capture falling due on
+the way taken (with the mocap faults applied) and queued. :meth:`SimulatedRobot.publish` hands the
+queued captures to the QTM emulator: at once in lockstep, at the capture's moment in real time.
 
 So stepping, capturing, fault injection and the ``/truth`` message exist once, here.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
 import can
@@ -32,6 +31,8 @@ from sim_plant.joint_modules import EmulatedModules
 from sim_plant.lossy_bus import LossyBus
 from sim_plant.plant import Plant
 from sim_plant.qtm_server import QtmServer
+
+STEP_TOLERANCE_S = 1e-9  # float slack when the plant's time is compared with a capture's or a step's end
 
 
 def _stream_divisor(capture_rate_hz: float, stream_rate_hz: float) -> int:
@@ -106,10 +107,11 @@ class SimulatedRobot:
                     end.shutdown()
             raise
 
-    # --- the CAN side ---------------------------------------------------------------------
-
-    def tick_modules(self, t: float) -> None:
-        """The faults due at ``t``, then the modules' tick: references in, servo commands, status out."""
+    def step(self, t: float, until: float, budget_s: float | None = None) -> None:
+        """The robot's moment at ``t``: the faults due at ``t``, the modules' tick (references in, servo
+        commands, status out), then the plant on to ``until``, each capture due on the way queued for
+        :meth:`publish`. ``budget_s``: the plant stops after that much wall time even if short of ``until``
+        (a rig whose plant cannot keep up still keeps its modules' status schedule: it catches up later)."""
         for fault in self.schedule.due(t):
             # SimFault holds a node for the module kinds and a value for the kinds with a unit (validated);
             # a bus-off is refused at construction without the channel
@@ -123,22 +125,21 @@ class SimulatedRobot:
                 assert fault.node is not None
                 self.modules.inject(fault.node, fault.kind)
         self.modules.tick(t)
-
-    # --- the plant and the cameras --------------------------------------------------------
-
-    def step(self, n: int = 1) -> None:
-        """``n`` plant steps, each followed by the captures due at its end (queued for :meth:`publish`)."""
         plant = self.plant
-        for _ in range(n):
+        last_start = until - plant.params.step_s + STEP_TOLERANCE_S  # a step that starts by then ends by until
+        give_up = None if budget_s is None else time.monotonic() + budget_s
+        while plant.t <= last_start:
             plant.step()
-            self.capture()
+            self._capture()
+            if give_up is not None and time.monotonic() >= give_up:
+                break
 
-    def capture(self) -> None:
+    def _capture(self) -> None:
         """Queue every capture due at the plant's time (none without cameras)."""
         if self.server is None:
             return
         plant = self.plant
-        while plant.t + 1e-9 >= self._next_capture:
+        while plant.t + STEP_TOLERANCE_S >= self._next_capture:
             frame = self.schedule.capture(plant.t, plant.head_marker_pose(),
                                           streamed=(self._frame + 1) % self._stream_divisor == 0)
             if frame.new_measurement:  # numbered afresh from this frame on: a glitch due with it waits
@@ -148,7 +149,9 @@ class SimulatedRobot:
             self._next_capture += self._capture_period
 
     def publish(self) -> int:
-        """Hand the queued captures to the QTM emulator, in capture order; how many."""
+        """Hand the captures due so far (the first, at the plant's start, included) to the QTM emulator, in
+        capture order; how many."""
+        self._capture()
         queued, self._queued = self._queued, []
         server = self.server
         if server is None:  # no cameras: nothing was captured

@@ -16,8 +16,8 @@ from mamba_core.config.scenario import CurrentSpec
 from mamba_hil.current import CurrentObserver, IntegralLOS, crab_angle, ilos_offset, ilos_rate
 from mamba_hil.guidance import path_following_velocity
 from mamba_hil.guidance_controller import GuidanceController
-from mamba_hil.kinematic_preview import run_kinematic
 from mamba_hil.runners.dynamic import run_closed_loop
+from mamba_hil.runners.kinematic_preview import run_kinematic
 
 SCENARIOS = CONFIG_DIR / "scenarios"
 

@@ -14,9 +14,9 @@ from hypothesis import strategies as st
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.loader import Mission
 from mamba_hil.guidance_controller import GuidanceController
-from mamba_hil.kinematic_preview import run_kinematic
 from mamba_hil.path import SEARCH_WINDOW, PolylinePath
 from mamba_hil.runners.dynamic import run_closed_loop
+from mamba_hil.runners.kinematic_preview import run_kinematic
 
 FIG7 = CONFIG_DIR / "scenarios" / "fig7.yaml"
 

@@ -10,7 +10,7 @@ import pytest
 
 from mamba_core.config import CONFIG_DIR, load_mission
 from mamba_core.config.loader import Mission
-from mamba_hil.kinematic_preview import run_kinematic
+from mamba_hil.runners.kinematic_preview import run_kinematic
 
 SCENARIOS = ["fig6", "fig7", "fig8"]
 

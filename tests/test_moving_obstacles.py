@@ -18,9 +18,9 @@ from mamba_core.config.motion import ObstacleTrack
 from mamba_hil.current import crab_angle
 from mamba_hil.guidance import CircleObstacle, circling_direction, decide, demands_avoidance, relative_course
 from mamba_hil.guidance_controller import GuidanceController
-from mamba_hil.kinematic_preview import run_kinematic
 from mamba_hil.obstacles import known_states
 from mamba_hil.runners.dynamic import run_closed_loop
+from mamba_hil.runners.kinematic_preview import run_kinematic
 from mamba_hil.summary import format_summary
 
 SCENARIOS = CONFIG_DIR / "scenarios"

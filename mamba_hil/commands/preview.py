@@ -18,7 +18,7 @@ from mamba_vocabulary import Stop, StopReason
 
 def _kinematic(mission: Mission) -> dict:
     """The kinematic vehicle has no lifecycle: it runs until the path end or the scenario's duration."""
-    from mamba_hil.kinematic_preview import run_kinematic
+    from mamba_hil.runners.kinematic_preview import run_kinematic
 
     summary = run_kinematic(mission)[0]
     stop = Stop(StopReason.PATH_END if summary["path_end_reached"] else StopReason.DURATION_REACHED)

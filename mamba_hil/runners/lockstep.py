@@ -25,7 +25,7 @@ from mamba_hil.runners.true_course import TrueCourse
 from mamba_hil.timebase import LOCKSTEP_START_EPOCH_NS, TimeBase
 from sim_plant.simulated_robot import SimulatedRobot
 
-SETTLE_YIELDS = 3  # event-loop turns without a new pose before a tick's poses count as delivered
+SETTLE_YIELDS = 3  # event-loop turns without a new packet before a tick's poses count as delivered
 
 
 @dataclass
@@ -34,12 +34,16 @@ class FieldRunResult:
     summary: dict
 
 
-async def _deliver(counter: Callable[[], int]) -> None:
-    """Let the event loop run until the poses already on the loopback socket have been handled."""
-    quiet, seen = 0, counter()
+async def _deliver(packets_read: Callable[[], int], streamed: int) -> None:
+    """Let the event loop run until the driver has read the ``streamed`` data packets the emulator sent so
+    far (one turn or two: TCP on loopback keeps their order), or, where some never count (a packet
+    the driver's framing refused), until no new one came in ``SETTLE_YIELDS`` turns."""
+    quiet, seen = 0, packets_read()
     for _ in range(200):
+        if seen >= streamed:
+            return
         await asyncio.sleep(0)
-        now = counter()
+        now = packets_read()
         quiet = quiet + 1 if now == seen else 0
         seen = now
         if quiet >= SETTLE_YIELDS:
@@ -47,13 +51,13 @@ async def _deliver(counter: Callable[[], int]) -> None:
 
 
 class LockstepClock:
-    """The simulated time: each tick first moves the simulated robot on by one control period (the plant
-    steps, the emulated QTM publishes each capture, the poses are read from loopback), then runs
-    ``before_tick``, so the daemon's tick sees the world as it is at that moment; after the tick the
-    emulated modules answer and ``after_tick`` runs. With ``realtime`` each tick also waits for the wall
-    clock."""
+    """The simulated time: each tick first hands the simulated robot's captures to the emulated QTM and
+    lets the poses be read from loopback, then runs ``before_tick``, so the daemon's tick at ``t`` sees the
+    world as it is at that moment; after the tick ``after_tick`` runs and the robot takes its step at ``t``
+    (the modules answer the tick's references, the plant moves on by one period). The first tick is at 0.
+    With ``realtime`` each tick also waits for the wall clock."""
 
-    def __init__(self, mission: Mission, robot: SimulatedRobot, poses_received: Callable[[], int], *,
+    def __init__(self, mission: Mission, robot: SimulatedRobot, packets_read: Callable[[], int], *,
                  realtime: bool = False) -> None:
         s = mission.scenario
         self.period = 1.0 / s.control.rate_hz
@@ -62,8 +66,7 @@ class LockstepClock:
         self.before_tick: Callable[[float], None] | None = None
         self.after_tick: Callable[[float], None] | None = None
         self._robot = robot
-        self._poses_received = poses_received
-        self._substeps = max(1, int(round(self.period / robot.plant.params.step_s)))
+        self._packets_read = packets_read  # the data packets the daemon's QTM driver has read
         self._streamed = 0  # the server's packets_streamed at the last delivery
         self._realtime = realtime
         self._wall0: float | None = None
@@ -84,15 +87,14 @@ class LockstepClock:
             await asyncio.sleep(max(0.0, self._wall0 + self.t - time.perf_counter()))
             wall, last = time.perf_counter(), self._last_wall
             period, self._last_wall = (None if last is None else wall - last), wall
-        self._robot.step(self._substeps)
+        self.t = self.ticks * self.period
         self._robot.publish()
-        self.t = self.ticks * self.period + self.period
         server = self._robot.server
         assert server is not None  # for_mission gives the robot its QTM emulator
         if server.packets_streamed != self._streamed:  # poses on their way: let them arrive
             self._streamed = server.packets_streamed
             await server.drain()
-            await _deliver(self._poses_received)
+            await _deliver(self._packets_read, server.packets_streamed)
         else:  # nothing sent since the last delivery: one turn for whatever else the event loop has
             await asyncio.sleep(0)
         if self.before_tick is not None:
@@ -100,9 +102,9 @@ class LockstepClock:
         return Tick(self.t, period)
 
     def ticked(self, tick: Tick) -> None:
-        self._robot.tick_modules(tick.t)
         if self.after_tick is not None:
             self.after_tick(tick.t)
+        self._robot.step(tick.t, tick.t + self.period)
         self.ticks += 1
 
     def overran(self, tick: Tick, compute: float) -> bool:
@@ -141,8 +143,7 @@ async def field_run(
     robot = SimulatedRobot.for_mission(mission, bus=sim_bus, qtm_spec=qtm_spec, mocap_sim=private)
     plant, server = robot.plant, robot.server
     assert server is not None  # for_mission gives the robot its QTM emulator
-    received = {"n": 0}
-    clock = LockstepClock(mission, robot, lambda: received["n"], realtime=realtime)
+    clock = LockstepClock(mission, robot, lambda: mocap.stats.received, realtime=realtime)  # mocap: below
     joint_bus = JointBus(joint_bus_spec(mission.robot), can_channel(mission.lab.can), bus=daemon_bus, clock=clock)
     base = TimeBase(time.time_ns() if realtime else LOCKSTEP_START_EPOCH_NS, clock)
     start_s = base.start_epoch_ns * 1e-9
@@ -168,7 +169,6 @@ async def field_run(
     clock.before_tick, clock.after_tick = before_tick, after_tick
 
     def on_pose(sample) -> None:
-        received["n"] += 1
         core.on_pose(sample, "qtm")
 
     await server.start()

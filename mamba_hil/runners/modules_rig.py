@@ -8,17 +8,18 @@ daemon's driver.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import math
 import resource
 import signal
 import sys
-import time
 
 from drivers.can_endpoint import CanBusError
 from mamba_core.config import ConfigError, load_lab, load_robot
 from mamba_core.config.lab import CanBusSpec
 from mamba_core.config.robot import RobotConfig
 from mamba_hil.arguments import RUN_SECONDS, number
+from mamba_hil.runners.run_loop import WallClock, tick_until
 from sim_plant.joint_modules import EmulatedModules, ModuleStats
 from sim_plant.params import PlantParams
 from sim_plant.plant import Plant
@@ -35,36 +36,28 @@ def run_realtime(
 ) -> tuple[ModuleStats, float]:
     """The modules on a fresh plant (straight, at rest) in real time for ``duration_s`` (inf: until SIGTERM).
 
-    The modules tick every ``tick_s`` and keep their status schedule whatever the plant costs: after each
-    tick the plant steps towards real time for at most ``plant_share`` of a tick. Returns the stats and
-    how far (s) the plant was behind real time at the end (0 when the machine kept up).
+    The simulated robot (no cameras) takes its step every ``tick_s`` on the wall clock, and its modules keep
+    their status schedule whatever the plant costs: the plant steps for at most ``plant_share`` of a tick and
+    catches up later. Returns the stats and how far (s) the plant was behind real time at the end (0 when
+    the machine kept up).
     """
     plant = Plant(PlantParams.from_robot(robot, step_s=step_s))
     plant.reset(cm=(0.0, 0.0), heading=0.0)
-    sim = SimulatedRobot(plant, EmulatedModules(robot, plant, can_spec=can_spec))  # no cameras
-    stop = False
+    sim = SimulatedRobot(plant, EmulatedModules(robot, plant, can_spec=can_spec))
+    clock = WallClock(tick_s, spin_s=0.0)  # no spinning: beside the daemon on one CPU (the vcan guest) it would take its time
 
-    def _stop(*_: object) -> None:
-        nonlocal stop
-        stop = True
+    async def serve() -> None:
+        stop = asyncio.Event()
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+        print("joint modules running", flush=True)
+        await tick_until(clock, lambda tick: sim.step(tick.t, tick.t + tick_s, plant_share * tick_s),
+                         lambda: stop.is_set() or clock.now() >= duration_s)
 
-    signal.signal(signal.SIGTERM, _stop)
-    print("joint modules running", flush=True)
-    t0 = time.monotonic()
-    now = 0.0
-    k = 0
     try:
-        while not stop and now < duration_s:
-            now = time.monotonic() - t0
-            sim.tick_modules(now)
-            deadline = time.monotonic() + plant_share * tick_s
-            while plant.t + step_s <= now and time.monotonic() < deadline:
-                sim.step()
-            k = max(k + 1, math.floor(now / tick_s) + 1)
-            time.sleep(max(0.0, t0 + k * tick_s - time.monotonic()))
+        asyncio.run(serve())
     finally:
         sim.close()
-    return sim.modules.stats, max(0.0, now - plant.t)
+    return sim.modules.stats, max(0.0, clock.now() - plant.t)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,8 +2,9 @@
 
 The robot as the daemon sees it over the configured CAN bus (vcan0 by default) and the QTM protocol on
 loopback: run ``mamba-hil sim`` and ``mamba-hil run`` as two processes (or on two machines sharing a
-CAN bus) for the hardware-in-the-loop setup. The plant advances in steps of one mocap capture period
-against absolute monotonic deadlines; SIGINT/SIGTERM/SIGHUP end it.
+CAN bus) for the hardware-in-the-loop setup. The simulated robot takes its step once a mocap capture
+period, ticked by the run loop on the wall clock (:class:`mamba_hil.runners.run_loop.WallClock`);
+SIGINT/SIGTERM/SIGHUP end it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 from mamba_core.config import Mission
 from mamba_hil.precise_sleep import sleep_until
 from mamba_hil.run_log import log_channels as ch
+from mamba_hil.runners.run_loop import Tick, WallClock, tick_until
 from mamba_hil.stop_signals import STOP_SIGNALS
 from sim_plant.simulated_robot import SimulatedRobot
 
@@ -32,7 +34,7 @@ HAND_OVER_S = 0.002
 class SimStats:
     sim_time_s: float = 0.0
     frames: int = 0
-    late_steps: int = 0  # capture periods that started more than one period late
+    late_steps: int = 0  # steps after which whole capture periods had passed (those were skipped)
 
 
 async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None,
@@ -45,7 +47,7 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
     daemon (``mamba-hil run --with-sim``) the signals are the daemon's, whichever task starts first.
     ``live_view`` (:class:`mamba_hil.live_view.LiveView`) gets the mission and the plant's truth;
     ``on_truth`` gets the truth too (the ``/truth`` message, ``t`` on the sim's clock), once a capture period,
-    just after the faults due at its time were applied (``run --with-sim`` logs it in the daemon's run).
+    just before the robot's step at its time (``run --with-sim`` logs it in the daemon's run).
     ``bus``: the modules' CAN bus (default: the lab's interface). The scenario's ``sim.faults`` are
     applied on the way (:class:`sim_plant.simulated_robot.UnsupportedFault` if the bus cannot produce one).
     """
@@ -70,37 +72,31 @@ async def run_sim(mission: Mission, *, bus=None, duration_s: float | None = None
                 loop.add_signal_handler(sig, stop.set)
                 installed.append(sig)
     period = 1.0 / s.sim.mocap.capture_rate_hz
-    substeps = max(1, int(round(period / plant.params.step_s)))
     hand_over = min(HAND_OVER_S, 0.25 * period)
+    clock = WallClock(period, FRAME_CLOCK_SPIN_S)
     stats = SimStats()
     if live_view is not None:
         live_view.start_run(time.time_ns())
         live_view.write(ch.MISSION, ch.mission_message(mission), 0.0)
-    start = time.monotonic()
-    k = 0
-    robot.capture()  # the first frame, at t = 0
+
+    async def moment(tick: Tick) -> None:
+        # The captures due by now leave at their moment, as QTM's camera clock sends them; the robot's step
+        # waits a moment, so that beside the daemon (run --with-sim) it does not stand between the pose and
+        # the daemon's tick: the references that came in so far act from this capture on.
+        stats.frames += robot.publish()
+        await sleep_until(clock.monotonic_at(tick.t) + hand_over, FRAME_CLOCK_SPIN_S)
+        if live_view is not None or on_truth is not None:
+            truth = robot.truth(plant.t)
+            if live_view is not None:
+                live_view.write(ch.TRUTH, truth, plant.t)
+            if on_truth is not None:
+                on_truth(truth)
+        robot.step(tick.t, tick.t + period)
+
     try:
-        while not stop.is_set() and (duration_s is None or plant.t < duration_s):
-            # The capture at plant.t leaves at its moment, as QTM's camera clock sends it; the work for the
-            # next one waits a moment, so that beside the daemon (run --with-sim) it does not stand between
-            # the pose and the daemon's tick.
-            deadline = start + k * period
-            await sleep_until(deadline, FRAME_CLOCK_SPIN_S)
-            if time.monotonic() - deadline > period:
-                stats.late_steps += 1
-            stats.frames += robot.publish()
-            await sleep_until(deadline + hand_over, FRAME_CLOCK_SPIN_S)
-            robot.tick_modules(plant.t)  # the references that came in so far act from this capture on
-            if live_view is not None or on_truth is not None:
-                truth = robot.truth(plant.t)
-                if live_view is not None:
-                    live_view.write(ch.TRUTH, truth, plant.t)
-                if on_truth is not None:
-                    on_truth(truth)
-            robot.step(substeps)
-            k += 1
+        await tick_until(clock, moment, lambda: stop.is_set() or (duration_s is not None and plant.t >= duration_s))
     finally:
-        stats.sim_time_s = plant.t
+        stats.sim_time_s, stats.late_steps = plant.t, clock.late_ticks
         for sig in installed:
             loop.remove_signal_handler(sig)
         await server.stop()

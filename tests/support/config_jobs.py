@@ -29,7 +29,7 @@ def exercise_mission(path: str) -> dict:
         mission = load_mission(path)
     except ConfigError as exc:
         return {"file": exc.file, "field": exc.field, "text": str(exc)}
-    from mamba_hil.kinematic_preview import run_kinematic
+    from mamba_hil.runners.kinematic_preview import run_kinematic
     from sim_plant.plant import Plant
 
     short = mission.with_scenario(mission.scenario.model_copy(
