@@ -16,7 +16,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
+
 from mamba_core.config import Mission
+from mamba_core.config.lab import QtmSpec
 from mamba_hil.control_loop import run_time_limit_s
 from mamba_hil.run_log import log_channels as ch
 from mamba_hil.runners.daemon_core import DaemonCore
@@ -111,6 +114,17 @@ class LockstepClock:
         return False  # the simulated time waits for the daemon
 
 
+def _loopback_robot(mission: Mission, bus: can.BusABC) -> tuple[SimulatedRobot, QtmSpec]:
+    """The mission's simulated robot on ``bus``, its QTM emulator on a free loopback port, and that
+    emulator's spec (the daemon's driver connects to it). Nobody is to discover this run's own emulator:
+    runs side by side (sweeps, fault campaigns, the test suite's workers) would each try to bind the
+    discovery port."""
+    mocap = mission.scenario.sim.mocap
+    qtm_spec = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})
+    private = mocap.model_copy(update={"server": mocap.server.model_copy(update={"discovery_port": None})})
+    return SimulatedRobot.for_mission(mission, bus=bus, qtm_spec=qtm_spec, mocap_sim=private), qtm_spec
+
+
 async def field_run(
     mission: Mission,
     runs_dir: Path,
@@ -134,13 +148,8 @@ async def field_run(
     from drivers.qtm_mocap import QtmMocap
     from mamba_core.driver_specs import can_channel, inprocess_pair, joint_bus_spec, qtm_driver_spec
 
-    s = mission.scenario
-    qtm_spec = mission.lab.qtm.model_copy(update={"host": "127.0.0.1", "port": 0})  # loopback, a free port
     sim_bus, daemon_bus = inprocess_pair(mission.lab.can)
-    # This run's own emulator, on a free loopback port: nobody is to discover it, and runs side by side
-    # (sweeps, fault campaigns, the test suite's workers) would each try to bind the discovery port.
-    private = s.sim.mocap.model_copy(update={"server": s.sim.mocap.server.model_copy(update={"discovery_port": None})})
-    robot = SimulatedRobot.for_mission(mission, bus=sim_bus, qtm_spec=qtm_spec, mocap_sim=private)
+    robot, qtm_spec = _loopback_robot(mission, sim_bus)
     plant, server = robot.plant, robot.server
     assert server is not None  # for_mission gives the robot its QTM emulator
     clock = LockstepClock(mission, robot, lambda: mocap.stats.received, realtime=realtime)  # mocap: below
@@ -177,7 +186,7 @@ async def field_run(
     await mocap.start()
     wall0 = time.perf_counter()
     try:
-        await drive(core, clock, until=run_time_limit_s(s))
+        await drive(core, clock, until=run_time_limit_s(mission.scenario))
     finally:
         await mocap.stop()
         await server.stop()
