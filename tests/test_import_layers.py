@@ -36,7 +36,7 @@ def tree_copy(tmp_path) -> Path:
 @pytest.mark.parametrize("module, imported", [
     ("sim_plant/plant.py", "mamba_hil.heading_control"),  # daemon logic outside the three named before
     ("sim_plant/realtime.py", "mamba_hil.summary"),
-    ("sim_plant/qtm_server.py", "mamba_hil.control_logic"),
+    ("sim_plant/qtm_server/server.py", "mamba_hil.control_logic"),
 ])
 def test_a_simulator_import_outside_its_allow_list_is_caught(tree_copy, module, imported):
     """sim_plant/ may import the vocabulary, the drivers and a named list of core modules; anything else of the

@@ -44,7 +44,7 @@ from sim_plant.mocap_noise import MocapNoise, WorldPose
 from sim_plant.qtm_codec import BodyPose, Component, Event, FrameContent, PacketType, StreamRequest
 from sim_plant.qtm_measurement import CommandRefused, Measurement
 
-LOG = logging.getLogger(__name__)
+LOG = logging.getLogger(__package__)  # the emulator's one logger, sim_plant.qtm_server
 
 PARAMETER_SECTIONS = {
     "all", "general", "3d", "6d", "analog", "force", "gazevector", "eyetracker", "image",
