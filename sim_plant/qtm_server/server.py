@@ -23,26 +23,24 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
-import ipaddress
 import logging
 import math
 import socket
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
-from functools import lru_cache, partial
-from typing import Any, cast
-
-import numpy as np
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
 
 from drivers import qtm_wire as wire
-from mamba_hil.config.lab import QtmSpec, QtmTransform
+from mamba_hil.config.lab import QtmSpec
 from mamba_hil.config.scenario import MocapSim
 from sim_plant import qtm_codec as codec
-from sim_plant.mocap_noise import MocapNoise, WorldPose
-from sim_plant.qtm_codec import BodyPose, Component, Event, FrameContent, PacketType, StreamRequest
+from sim_plant.qtm_codec import Component, Event, PacketType, StreamRequest
 from sim_plant.qtm_measurement import CommandRefused, Measurement
+from sim_plant.qtm_server.capture import Capture, Frame
+from sim_plant.qtm_server.discovery import Discovery
+from sim_plant.qtm_server.udp import UdpSender
 
 LOG = logging.getLogger(__package__)  # the emulator's one logger, sim_plant.qtm_server
 
@@ -65,46 +63,9 @@ NEED_CONTROL = "You must be master to issue this command"
 NUMBERING_EVENTS = frozenset({Event.EventConnected, Event.EventCaptureStarted, Event.EventRTfromFileStarted})
 
 
-def qtm_from_world(
-    pose: tuple[float, float, float, float], transform: QtmTransform
-) -> tuple[np.ndarray, float]:
-    """A world pose (x, y, z m, heading rad) in QTM's frame: position in mm, heading in rad.
-
-    Inverse of the lab transform p_world = Rz(yaw) p_qtm + translation.
-    """
-    x, y, z, heading = pose
-    yaw = math.radians(transform.yaw_deg)
-    tx, ty, tz = transform.translation_m
-    c, s = math.cos(yaw), math.sin(yaw)
-    dx, dy = x - tx, y - ty
-    position_m = np.array([c * dx + s * dy, -s * dx + c * dy, z - tz])
-    return position_m * 1000.0, heading - yaw
-
-
-def _checked_pose(pose: object) -> tuple[float, float, float, float] | None:
-    """The pose as four finite floats; anything else from the plant is a lost body."""
-    if pose is None:
-        return None
-    try:  # anything: not iterable, or not four numbers, is a TypeError or a ValueError
-        x, y, z, heading = (float(v) for v in cast(Iterable[Any], pose))
-    except (TypeError, ValueError):
-        x = y = z = heading = math.nan
-    if not all(math.isfinite(v) for v in (x, y, z, heading)):
-        LOG.warning("QTM emulator: unusable head pose %r, sent as a lost body", pose)
-        return None
-    return x, y, z, heading
-
-
 def _is_stream_stop(command: str) -> bool:
     """``StreamFrames Stop``, in any letter case."""
     return [word.lower() for word in command.split(maxsplit=2)[:2]] == ["streamframes", "stop"]
-
-
-def _yaw_matrix(angle: float) -> np.ndarray:
-    """The rotation by ``angle`` (rad) about z: the body of a planar robot (a hundred a second, where
-    scipy's Rotation costs ten times as much)."""
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
 
 
 @lru_cache(maxsize=64)
@@ -117,28 +78,6 @@ def _parameters_packet(version: tuple[int, int], sections: frozenset[str], rate_
 
 
 MAX_AWAITING_CURRENT = 8  # GetCurrentFrame requests of one client held for a new measurement's first frame
-
-
-@dataclass
-class _Frame:
-    """One capture frame: the measured pose, turned into QTM's components only when a packet of it is
-    built (most frames of a 100 Hz capture streamed at 10 Hz are never sent)."""
-
-    number: int
-    timestamp_us: int
-    seen: WorldPose | None  # the head body's measured world pose (None: not tracked)
-    due_t: float
-    to_content: Callable[[WorldPose | None], FrameContent]
-    encoded: dict[tuple[Component, ...], bytes] = field(default_factory=dict)
-    _content: FrameContent | None = None
-
-    def packet(self, components: tuple[Component, ...]) -> bytes:
-        if components not in self.encoded:
-            if self._content is None:
-                self._content = self.to_content(self.seen)
-            parts = [codec.frame_component(kind, self._content) for kind in components]
-            self.encoded[components] = codec.data(self.timestamp_us, self.number, parts)
-        return self.encoded[components]
 
 
 @dataclass
@@ -207,28 +146,6 @@ class _Client:
         self.writer.write(data)
 
 
-class _Discovery(asyncio.DatagramProtocol):
-    """QTM's UDP discovery: a Discover packet carrying a reply port gets this server's info and base port."""
-
-    def __init__(self, server: "QtmServer") -> None:
-        self._server = server
-        self.transport: asyncio.DatagramTransport | None = None
-
-    # narrower than BaseProtocol's, as typeshed's DatagramProtocol has it: a datagram endpoint's transport
-    def connection_made(self, transport: asyncio.DatagramTransport) -> None:  # type: ignore[override]
-        self.transport = transport
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        if len(data) != wire.HEADER.size + 2 or self.transport is None:
-            return
-        size, kind = wire.HEADER.unpack_from(data)
-        if size != len(data) or kind != PacketType.PacketDiscover.value or not self._server.may_send_udp(addr[0]):
-            return
-        reply_port = int.from_bytes(data[wire.HEADER.size:], "big")
-        if reply_port:
-            self.transport.sendto(self._server.discovery_reply(), (addr[0], reply_port))
-
-
 class QtmServer:
     """Emulated QTM. ``qtm_spec``: lab ``qtm`` section; ``mocap_sim``: scenario ``sim.mocap``.
 
@@ -251,32 +168,24 @@ class QtmServer:
         self._spec = qtm_spec
         self._sim = mocap_sim
         self._limits = mocap_sim.server
-        self._noise = MocapNoise(mocap_sim, seed)
-        self._body_names = (*other_bodies, qtm_spec.body, *(name for name, _ in obstacle_bodies))
-        self._obstacle_tracks = tuple(where for _, where in obstacle_bodies)
-        self._head_index = len(other_bodies)
-        self._markers_mm = tuple((1000.0 * x, 1000.0 * y, 1000.0 * z) for x, y, z in mocap_sim.markers_m)
         self._cameras = tuple(
             codec.Camera(40_000 + k, (3000.0 * math.cos(2 * math.pi * k / self._limits.cameras),
                                       3000.0 * math.sin(2 * math.pi * k / self._limits.cameras), 2500.0))
             for k in range(self._limits.cameras))
         self._port = qtm_spec.port
-        self._frame_number = 0
-        self._time_origin = 0.0  # simulated time of the current measurement's timestamp 0
-        self._renumber = False  # a new measurement began: the next frame is its first
         self.packets_streamed = 0  # data packets handed to a TCP connection or the UDP socket
-        self._pending: deque[_Frame] = deque()
-        self._latest: _Frame | None = None
         # GetCurrentFrame asked while a new measurement has no frame yet: answered with its first, as QTM does
         self._awaiting_current: list[tuple[_Client, tuple[Component, ...]]] = []
         self._clients: set[_Client] = set()
         self._master: _Client | None = None
         self._state = Event.EventConnected
         self._measurement = Measurement(mocap_sim.server, capture_rate_hz=mocap_sim.capture_rate_hz)
+        self._capture = Capture(qtm_spec, mocap_sim, seed, self._measurement,
+                                other_bodies=other_bodies, obstacle_bodies=obstacle_bodies)
         self._server: asyncio.Server | None = None
-        self._udp: asyncio.DatagramTransport | None = None
-        self._discovery: asyncio.DatagramTransport | None = None
-        self._allowed_udp = {ipaddress.IPv4Address(a) for a in self._limits.udp_allowed_hosts}
+        self._udp = UdpSender(qtm_spec.host, self._limits.udp_allowed_hosts)
+        self._discovery = Discovery(qtm_spec.host, self._limits.discovery_port, self._limits.cameras,
+                                    lambda: self._port, self._udp.may_send)
         self._timers: set[asyncio.TimerHandle] = set()
         self._refused = self._evicted = 0
         self._refusal_logged = -math.inf
@@ -289,12 +198,12 @@ class QtmServer:
     @property
     def discovery_port(self) -> int | None:
         """The UDP discovery port once started (None: discovery off or its port was taken)."""
-        return None if self._discovery is None else self._discovery.get_extra_info("sockname")[1]
+        return self._discovery.port
 
     @property
     def frames_published(self) -> int:
         """The number of the last frame captured (frames of the current measurement)."""
-        return self._frame_number
+        return self._capture.frame_number
 
     @property
     def connections(self) -> int:
@@ -305,17 +214,8 @@ class QtmServer:
         return self._measurement
 
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
-        if self._udp is None:
-            self._udp, _ = await loop.create_datagram_endpoint(
-                asyncio.DatagramProtocol, local_addr=(self._spec.host, 0)
-            )
-        if self._discovery is None and self._limits.discovery_port is not None:
-            try:
-                self._discovery, _ = await loop.create_datagram_endpoint(
-                    lambda: _Discovery(self), local_addr=(self._spec.host, self._limits.discovery_port))
-            except OSError as exc:
-                LOG.warning("QTM emulator: no discovery on UDP port %d: %s", self._limits.discovery_port, exc)
+        await self._udp.open()
+        await self._discovery.open()
         await self._listen()
 
     async def set_available(self, available: bool) -> None:
@@ -349,10 +249,8 @@ class QtmServer:
             async with asyncio.timeout(1.0):
                 await self.drain()
         await self.set_available(False)
-        for transport in (self._udp, self._discovery):
-            if transport is not None:
-                transport.close()
-        self._udp = self._discovery = None
+        self._udp.close()
+        self._discovery.close()
 
     def emit_event(self, value: Event) -> None:
         """A QTM state change (capture started/stopped, ...): sent to every client, kept for GetState."""
@@ -370,24 +268,8 @@ class QtmServer:
         whose rate selects its frame number. Frames leave in capture order: a frame is never overtaken.
         While no measurement is open (after Close, or a file loaded but not playing) nothing is streamed.
         """
-        if not math.isfinite(t):
-            LOG.warning("QTM emulator: ignoring a capture frame at non-finite time %r", t)
-            return
-        if self._renumber:
-            self._renumber, self._frame_number, self._time_origin = False, 0, t
-        self._frame_number += 1
-        seen = self._noise.observe(_checked_pose(pose))
-        self._measurement.record(self._frame_number, seen)
-        due = t + self._sim.latency_s + max(0.0, extra_latency_s)
-        if self._pending:
-            due = max(due, self._pending[-1].due_t)
-        timestamp_us = round((t - self._time_origin) * 1e6)
-        content = self._content
-        if self._obstacle_tracks:
-            content = partial(self._content, obstacles=self._obstacles_at(t))
-        self._pending.append(_Frame(self._frame_number, timestamp_us, seen, due, content))
-        while self._pending and self._pending[0].due_t <= t + 1e-9:
-            self._release(self._pending.popleft())
+        for frame in self._capture.capture(t, pose, extra_latency_s):
+            self._release(frame)
 
     async def drain(self) -> None:
         """Wait until everything sent so far has been handed to the sockets."""
@@ -395,44 +277,7 @@ class QtmServer:
             with contextlib.suppress(ConnectionError, OSError):
                 await client.writer.drain()
 
-    def may_send_udp(self, host: str) -> bool:
-        """UDP goes to loopback, or to an address ``sim.mocap.server.udp_allowed_hosts`` lists."""
-        try:
-            address = ipaddress.ip_address(host)
-        except ValueError:
-            return False
-        return address.is_loopback or address in self._allowed_udp
-
-    def discovery_reply(self) -> bytes:
-        return codec.discover_reply(f"mamba-hil emulated QTM, {len(self._cameras)} cameras", max(0, self._port - 1))
-
-    # --- capture model ---------------------------------------------------------------------
-
-    def _obstacles_at(self, t: float) -> tuple[BodyPose | None, ...]:
-        """The obstacle bodies at simulated time ``t``, in QTM's frame (None: not tracked)."""
-        out: list[BodyPose | None] = []
-        for where in self._obstacle_tracks:
-            xy = where(t)
-            if xy is None or not all(math.isfinite(v) for v in xy):
-                out.append(None)
-                continue
-            position_mm, _ = qtm_from_world((float(xy[0]), float(xy[1]), 0.0, 0.0), self._spec.world_from_qtm)
-            out.append(BodyPose((float(position_mm[0]), float(position_mm[1]), float(position_mm[2])), np.eye(3)))
-        return tuple(out)
-
-    def _content(self, seen: WorldPose | None, obstacles: tuple[BodyPose | None, ...] = ()) -> FrameContent:
-        """What the cameras report of a measured pose: QTM's frame and units, the 6D body and its markers."""
-        others: list[BodyPose | None] = [None] * self._head_index
-        if seen is None:
-            return FrameContent([*others, None, *obstacles], [None] * len(self._markers_mm))
-        position_mm, heading = qtm_from_world(seen, self._spec.world_from_qtm)
-        residual_mm = self._noise.residual_m * 1000.0
-        head = BodyPose((float(position_mm[0]), float(position_mm[1]), float(position_mm[2])),
-                        _yaw_matrix(heading), residual_mm=residual_mm)
-        return FrameContent([*others, head, *obstacles], list(head.markers_mm(self._markers_mm)), residual_mm)
-
-    def _release(self, frame: _Frame) -> None:
-        self._latest = frame
+    def _release(self, frame: Frame) -> None:
         if not self._measurement.streams:
             return
         awaiting, self._awaiting_current = self._awaiting_current, []
@@ -448,8 +293,8 @@ class QtmServer:
         self.packets_streamed += 1
         if stream.udp_target is None:
             client.send(data)
-        elif self._udp is not None:
-            self._udp.sendto(data, stream.udp_target)
+        else:
+            self._udp.send(data, stream.udp_target)
 
     # --- network ---------------------------------------------------------------------------
 
@@ -600,7 +445,8 @@ class QtmServer:
         if "all" in sections:
             sections |= {"general", "3d", "6d"}
         client.send(_parameters_packet(client.version, frozenset(sections & {"general", "3d", "6d"}),
-                                       self._sim.capture_rate_hz, self._body_names, self._markers_mm, self._cameras,
+                                       self._sim.capture_rate_hz, self._capture.body_names, self._capture.markers_mm,
+                                       self._cameras,
                                        self._limits.start_on_trigger))
 
     def _cmd_get_current_frame(self, client: _Client, args: list[str]) -> None:
@@ -609,15 +455,16 @@ class QtmServer:
         except ValueError as exc:
             client.send(codec.error(str(exc)))
             return
+        latest = self._capture.latest
         if not self._measurement.streams:
             client.send(codec.no_more_data())
-        elif self._latest is None and self._renumber and (
+        elif latest is None and self._capture.renumber and (
                 sum(c is client for c, _ in self._awaiting_current) < MAX_AWAITING_CURRENT):
             self._awaiting_current.append((client, components))  # a measurement just begun: its first frame
-        elif self._latest is None:
+        elif latest is None:
             client.send(codec.no_more_data())
         else:
-            client.send(self._latest.packet(components))
+            client.send(latest.packet(components))
 
     def _cmd_stream_frames(self, client: _Client, args: list[str]) -> None:
         if args and args[0].lower() == "stop":
@@ -631,7 +478,7 @@ class QtmServer:
         target = None
         if request.udp_port is not None:
             target = (request.udp_host or client.host, request.udp_port)
-            if not self.may_send_udp(target[0]):
+            if not self._udp.may_send(target[0]):
                 client.send(codec.error(f"UDP streaming to {target[0]} is not allowed: loopback only, or an address"
                                         " listed in sim.mocap.server.udp_allowed_hosts"))
                 return
@@ -639,10 +486,11 @@ class QtmServer:
         client.stream = stream
         # A live QTM sends the next frame within one capture period; without a clock of its own the
         # emulator answers at once with the latest frame, or NoMoreData before the first one.
-        if self._latest is None or not self._measurement.streams:
+        latest = self._capture.latest
+        if latest is None or not self._measurement.streams:
             self._send_stream(client, stream, codec.no_more_data())
         else:
-            self._send_stream(client, stream, self._latest.packet(stream.components))
+            self._send_stream(client, stream, latest.packet(stream.components))
 
     def _divisor(self, request: StreamRequest) -> int:
         if request.divisor is not None:
@@ -677,7 +525,7 @@ class QtmServer:
             client.send(codec.error(NEED_CONTROL))
             return
         try:
-            reply, events = self._measurement.command(name, argument, self._frame_number)
+            reply, events = self._measurement.command(name, argument, self._capture.frame_number)
         except CommandRefused as refused:
             client.send(codec.error(str(refused)))
             return
@@ -691,7 +539,7 @@ class QtmServer:
         events: list[Event] = []
         for name in ("stop", "new", "start"):
             try:
-                events += self._measurement.command(name, "", self._frame_number)[1]
+                events += self._measurement.command(name, "", self._capture.frame_number)[1]
             except CommandRefused:  # Stop with nothing running, New in preview: QTM's answer, no event
                 pass
         self._follow(events)
@@ -699,8 +547,7 @@ class QtmServer:
     def _follow(self, events: list[Event]) -> None:
         """A command's events, EVENT_DELAY_S apart after its reply; a new measurement numbers frames afresh."""
         if NUMBERING_EVENTS.intersection(events):  # nothing captured before it is streamed after it
-            self._renumber, self._latest = True, None
-            self._pending.clear()
+            self._capture.restart()
         loop = asyncio.get_running_loop()
         for k, value in enumerate(events, start=1):
             timer = loop.call_later(EVENT_DELAY_S * k, self._timed_event, value)
