@@ -102,14 +102,14 @@ def test_control_is_released_when_a_capture_step_fails(tmp_path) -> None:
         await server.start()
         capture = QtmCapture(QtmDriverSpec(port=server.port), timeout_s=2.0)
         await capture.start()
-        assert server._master is None  # released after the start step
+        assert server._control.master is None  # released after the start step
         try:
             await capture.stop_and_save("run.qtm")  # refused: the emulator has no save directory
         except QtmCaptureError as exc:
             error = str(exc)
         else:
             error = None
-        released = server._master is None
+        released = server._control.master is None
         await server.stop()
         return error, released
 
