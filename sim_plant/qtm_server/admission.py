@@ -123,7 +123,7 @@ class Admission:
         self._answer = answer
         self._on_drop = on_drop
         self._server: asyncio.Server | None = None
-        self._refused = self._evicted = 0
+        self._refused = 0
         self._refusal_logged = -math.inf
 
     async def listen(self, host: str) -> None:
@@ -166,7 +166,6 @@ class Admission:
                 victim = max(stuck, key=lambda c: c.misbehaving_since(phase, now))
                 LOG.debug("QTM emulator: at %d connections, closing %s (%s)", len(self.clients), victim.host,
                           phase.value)
-                self._evicted += 1
                 self._drop(victim)
                 return True
         return False
