@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 from mamba_hil.config.lab import QtmSpec
 from mamba_hil.config.scenario import MocapSim
 from sim_plant.qtm_codec import Event
 from sim_plant.qtm_measurement import Measurement
 from sim_plant.qtm_server.admission import Admission, Client
-from sim_plant.qtm_server.capture import Capture
+from sim_plant.qtm_server.capture import Capture, ObstacleTrack
 from sim_plant.qtm_server.commands import Commands
 from sim_plant.qtm_server.control import RemoteControl
 from sim_plant.qtm_server.discovery import Discovery
@@ -36,7 +36,7 @@ class QtmServer:
         seed: int = 0,
         *,
         other_bodies: Sequence[str] = (),
-        obstacle_bodies: Sequence[tuple[str, Callable[[float], tuple[float, float] | None]]] = (),
+        obstacle_bodies: Sequence[tuple[str, ObstacleTrack]] = (),
     ) -> None:
         limits = mocap_sim.server
         self._host = qtm_spec.host
