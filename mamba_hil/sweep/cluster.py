@@ -25,7 +25,8 @@ from distributed.utils import get_mp_context
 
 CONNECT_TIMEOUT_S = 5.0
 _START_METHOD = {"distributed.worker.multiprocessing-method": "forkserver"}
-DEFAULT_DASHBOARD = ":8787"  # dask's own default: a port in use gets another one (dask says which)
+# dask's own port, on loopback only (":8787" would serve every interface); a port in use gets another (dask says which)
+DEFAULT_DASHBOARD = "127.0.0.1:8787"
 
 
 class ClusterError(Exception):
