@@ -128,6 +128,7 @@ class SimulatedRobot:
         plant = self.plant
         last_start = until - plant.params.step_s + STEP_TOLERANCE_S  # a step that starts by then ends by until
         give_up = None if budget_s is None else time.monotonic() + budget_s
+        self._capture()  # one due where the plant stands (its first, at t = 0, unless publish took it)
         while plant.t <= last_start:
             plant.step()
             self._capture()

@@ -109,10 +109,10 @@ class WallClock:
     def ticked(self, tick: Tick) -> None:
         assert self._origin is not None  # ticked after next_tick
         self._k += 1
-        behind = time.monotonic() - (self._origin + self._k * self.period)
-        if behind > self.period:  # whole periods missed: on to the next deadline still ahead
+        now = time.monotonic()
+        if now - (self._origin + self._k * self.period) > self.period:  # whole periods missed
             self.late_ticks += 1
-            self._k += math.floor(behind / self.period)
+            self._k = math.floor((now - self._origin) / self.period) + 1  # the next deadline still ahead
 
     def overran(self, tick: Tick, compute: float) -> bool:
         return tick.late > self.period
