@@ -23,7 +23,7 @@ import numpy as np
 
 from mamba_core.config import Mission, Obstacle
 from mamba_hil.control_loop import ControlLoop, ModuleHealth, Sink, run_time_limit_s
-from mamba_hil.runners.run_loop import SimulatedClock, tick_until
+from mamba_hil.runners.run_loop import SimulatedClock, Tick, tick_until
 from mamba_hil.runners.true_course import TrueCourse
 from mamba_vocabulary.samples import ObstacleFrame, PoseSample
 from sim_plant.batch import BatchPlant
@@ -145,11 +145,11 @@ class DynamicBatch:
                     self.runs[i].finish(self.tick)
             self._running = still
 
-    def step(self) -> None:
-        """One control tick of every robot still running and the plant steps after it."""
+    def step(self) -> bool:
+        """One control tick of every robot still running and the plant steps after it; False once none is."""
         runs, running = self.runs, self._running
         if not running:
-            return
+            return False
         now = self.ticks * self.tick
         pose_due = self.ticks % self.pose_every == 0
         angles = self.plant.joint_angles()
@@ -170,12 +170,16 @@ class DynamicBatch:
                     runs[i].error = exc
         self.ticks += 1
         self._retire()
+        return True
 
     def run(self) -> list[RobotRun]:
         """Every robot's run to its end, in the missions' order: the run loop ticks the batch on simulated time."""
         clock = SimulatedClock(self.tick, ticks=self.ticks)
-        asyncio.run(tick_until(clock, lambda tick: self.step(), lambda: not self._running))
+        asyncio.run(tick_until(clock, self._tick, lambda: not self._running))
         return self.runs
+
+    def _tick(self, tick: Tick) -> None:
+        self.step()
 
 
 def run_closed_loop(mission: Mission, sink: Sink | None = None) -> tuple[dict, ControlLoop]:
