@@ -81,6 +81,7 @@ class _Wire:
         self.ends: tuple[InProcessBus, ...] = ()
         self.lock = threading.Lock()
         self.room = threading.Condition(self.lock)  # a queue's head went onto the wire, or the wire shut down
+        self.room_waiters = 0  # threads waiting on room (real-time sends and waits; never on a simulated clock)
         self.t = -float("inf")  # the channel's time: the latest moment the wire was brought up to
         self.free_at = -float("inf")  # the wire is free from then on
         self.sending: tuple[InProcessBus, can.Message] | None = None
@@ -115,6 +116,21 @@ class _Wire:
             self.t = now
         return self.t
 
+    def busy(self) -> bool:
+        """Whether a frame is on the wire or queued (a bus-off holds the queues)."""
+        return self.sending is not None or any(end._tx for end in self.ends)
+
+    def advance_while_busy(self, deadline: float) -> bool:
+        """Run the wire from event to event until it is idle or the next event is after ``deadline`` (then
+        up to ``deadline``); whether it is idle. The channel's time is left at the last event's moment."""
+        while self.busy():
+            due = self.due
+            if due is None or due > deadline:
+                self.advance(deadline)
+                return False
+            self.advance(due)
+        return True
+
     def frame_s(self, msg: can.Message) -> float:
         key = (min(msg.dlc, 8), msg.is_extended_id)
         duration = self._frame_s.get(key)
@@ -143,7 +159,8 @@ class _Wire:
             self.sending = (winner, msg)
             self.done_at = at + self.frame_s(msg)
             self.changed()
-            self.room.notify_all()
+            if self.room_waiters:
+                self.room.notify_all()
 
     def deliver(self, msg: can.Message, sender: InProcessBus | None) -> None:
         local = None
@@ -278,7 +295,11 @@ class InProcessBus(can.BusABC):
         until = until if at is None else min(at, until)
         if self.simulated:
             return wire.advance(until)
-        wire.room.wait(max(0.0, until - self.clock()))  # woken early by a shutdown
+        wire.room_waiters += 1
+        try:
+            wire.room.wait(max(0.0, until - self.clock()))  # woken early by a shutdown
+        finally:
+            wire.room_waiters -= 1
         return wire.advance(self.clock())
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -307,7 +328,9 @@ class InProcessBus(can.BusABC):
         with wire.lock:
             now = wire.advance(self.clock())
             deadline = now + timeout
-            while wire.sending is not None or any(end._tx for end in wire.ends):
+            if self.simulated:  # no one to wait for: the wire's events in turn, up to the deadline
+                return wire.advance_while_busy(deadline)
+            while wire.busy():
                 if now >= deadline:
                     return False
                 now = self._wait(wire, deadline)
