@@ -398,8 +398,10 @@ class QtmMocap:
 
     def _on_event(self, event: QRTEvent) -> None:
         LOG.info("QTM event %s", event.name)
-        if event in RESTART_EVENTS and self._session is not None:
-            self._session.last_frame = self._session.last_timestamp_us = None
+        if event in RESTART_EVENTS:  # numbered afresh: the new measurement's frames repeat numbers and times
+            self._last_delivered = None
+            if self._session is not None:
+                self._session.last_frame = self._session.last_timestamp_us = None
 
     def _on_malformed(self, what: str) -> None:
         self._stats.rejected += 1

@@ -4,6 +4,8 @@ re-baselining on it without a reconnect."""
 
 from __future__ import annotations
 
+import asyncio
+
 import qtm_rt
 from qtm_rt.packet import QRTEvent, QRTPacket
 
@@ -107,3 +109,33 @@ def test_the_driver_follows_a_new_measurement_without_reconnecting() -> None:
         assert [s.frame for s in samples[30:40]] == list(range(10, 101, 10)), transport
         assert samples[30].t == 0.09 and stats.restarts == 1 and stats.reconnects == 0, (transport, stats)
         assert all(s.valid for s in samples)
+
+
+def test_a_new_measurement_just_after_the_stream_began_repeats_no_refusal() -> None:
+    """A measurement started as soon as the stream began (the daemon's own QTM capture at the start of a
+    run): its first streamed frame has the number and the timestamp of the last one delivered before it,
+    and is a new frame all the same once QTM said a capture started (before, it was refused as a duplicate:
+    test_qtm_daemon's run over UDP with a capture lost one frame in two runs of five)."""
+    async def scenario(transport: str):
+        server = QtmServer(spec(), MOCAP)
+        await server.start()
+        samples: list[PoseSample] = []
+        mocap = QtmMocap(driver_spec(server.port, transport=transport), samples.append)
+        await mocap.start()
+        for k in range(10):
+            server.publish(0.01 * k, pose_at(k))
+        await until(lambda: len(samples) >= 1)
+        server.new_measurement()
+        await asyncio.sleep(0.2)  # its events have come
+        for k in range(10, 30):
+            server.publish(0.01 * k, pose_at(k))
+        await until(lambda: any(s.frame == 20 for s in samples))
+        stats = mocap.stats
+        await mocap.stop()
+        await server.stop()
+        return samples, stats
+
+    for transport in ("tcp", "udp"):
+        samples, stats = run(scenario(transport))
+        assert [(s.frame, s.t) for s in samples[:3]] == [(10, 0.09), (10, 0.09), (20, 0.19)], transport
+        assert stats.rejected == stats.duplicates == 0, (transport, stats)
