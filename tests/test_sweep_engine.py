@@ -38,7 +38,8 @@ def write_spec(folder: Path, runner: str = "kinematic", axes: dict = AXES) -> Pa
 def swept(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sweep")
     out = folder / "out"
-    assert main(["sweep", str(write_spec(folder)), "--out", str(out), "--workers", "2"]) == 1  # a point failed
+    assert main(["sweep", str(write_spec(folder)), "--out", str(out), "--workers", "2",
+                 "--dashboard", "127.0.0.1:0"]) == 1  # a point failed (the dashboard on any free port: tests run side by side)
     return folder, out, pq.read_table(out / RESULTS_FILE).to_pylist()
 
 
