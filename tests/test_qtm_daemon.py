@@ -79,7 +79,11 @@ def test_run_with_sim_over_udp_records_a_qtm_capture(tmp_path) -> None:
     log = log_reader.load(run_dir)
     assert [(m["event"], m.get("file")) for m in log.channel("/qtm_capture")] == [
         ("started", None), ("saved", f"{run_dir.name}.qtm")]
-    assert summary["mocap"]["received"] > 30 and summary["mocap"]["rejected"] == 0
+    # The capture is a new measurement, numbered afresh as QTM does; begun this early, its first frame can
+    # repeat the number and time of the last one delivered and, over UDP, come before QTM's event says so:
+    # that one frame is refused as a duplicate (docs/protocols/qtm.md), never more.
+    mocap = summary["mocap"]
+    assert mocap["received"] > 30 and mocap["rejected"] == mocap["duplicates"] <= 1, mocap
     assert summary["final_state"] == "stopped"
 
 
