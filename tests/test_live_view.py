@@ -83,7 +83,7 @@ def watch(proc, port: int, stop_when_complete: bool, subprotocols=(FOXGLOVE,)) -
     return streams, err
 
 
-def check_stream(stream: Stream, topics: set[str], started_ns: int, subprotocol: str = FOXGLOVE[0]) -> None:
+def check_stream(stream: Stream, topics: set[str], started_ns: int, subprotocol: str = FOXGLOVE[0], err: str = "") -> None:
     assert stream.server_info["op"] == "serverInfo" and stream.subprotocol == subprotocol
     assert topics <= stream.topics()
     for channel in stream.channels.values():  # every advertised channel: received and decoded
@@ -95,7 +95,7 @@ def check_stream(stream: Stream, topics: set[str], started_ns: int, subprotocol:
         for stamp, _ in entries:  # Unix-epoch times of this run
             assert started_ns - 5e9 < stamp < time.time_ns() + 1e9, topic
     lines = [m.message for _, m in stream.messages[LOG]]
-    assert any(line.startswith("run ended: stopped") for line in lines), lines
+    assert any(line.startswith("run ended: stopped") for line in lines), (lines, err[-3000:])
 
 
 @pytest.mark.timeout(300)
@@ -110,8 +110,8 @@ def test_run_with_sim_streams_every_channel_to_foxglove_and_lichtblick_clients(t
     (foxglove, lichtblick), err = watch(proc, port, stop_when_complete=True, subprotocols=(FOXGLOVE, LICHTBLICK))
     # stopped in order by the signal; on a loaded machine the real-time run may stop on a fault first
     assert proc.returncode in (ExitCode.OK, ExitCode.FAULT), err[-3000:]
-    check_stream(foxglove, RUN_TOPICS, started, FOXGLOVE[0])
-    check_stream(lichtblick, RUN_TOPICS, started, LICHTBLICK[0])
+    check_stream(foxglove, RUN_TOPICS, started, FOXGLOVE[0], err)
+    check_stream(lichtblick, RUN_TOPICS, started, LICHTBLICK[0], err)
     assert "handshake failed" not in err
     assert f"ws://127.0.0.1:{port}" in err  # the endpoint is logged at start
     summary = json.loads(next(runs.glob("*/summary.json")).read_text())
