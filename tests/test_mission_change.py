@@ -10,6 +10,8 @@ import math
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -214,12 +216,22 @@ def test_a_lockstep_run_takes_a_changed_mission_at_a_safe_point_and_logs_it(tmp_
 
 # ----- ctl mission against a running daemon -----------------------------------------------------------
 
-def _run_with_sim(scenario: Path, runs: Path) -> subprocess.Popen:
-    """``mamba-hil run --with-sim`` of ``scenario`` into ``runs``, as a process."""
-    from support.run_support import cli, free_port
+@contextmanager
+def _running_with_sim(tmp_path: Path, scenario: Path) -> Iterator[tuple[subprocess.Popen, Path, str]]:
+    """``mamba-hil run --with-sim`` of ``scenario`` into tmp_path/runs, once its run is running: the process,
+    its run folder and the scenario's lab file; killed on the way out if it has not ended."""
+    from support.run_support import cli, free_port, wait_for_state
 
-    return cli("run", "--config", str(scenario), "--with-sim", "--no-figures", "--runs-dir", str(runs),
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    proc = cli("run", "--config", str(scenario), "--with-sim", "--no-figures", "--runs-dir", str(runs),
                "--qtm-port", str(free_port()))
+    try:
+        yield proc, wait_for_state(runs, "running", proc), yaml.safe_load(scenario.read_text())["lab"]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def _ctl_mission(lab: str, *files: str) -> subprocess.CompletedProcess:
@@ -236,16 +248,11 @@ def test_ctl_mission_changes_a_running_daemon_s_path_and_obstacles_and_refuses_a
     from drivers.zenoh_link import ZenohLink
     from drivers.zenoh_settings import SessionSpec
     from mamba_vocabulary.samples import SensedObstacle, SensedObstacles
-    from support.run_support import ctl, private_lab, private_scenario, wait_for_state, zenoh_endpoint
+    from support.run_support import ctl, private_lab, private_scenario, zenoh_endpoint
 
     lab_file = private_lab(tmp_path, sensed_obstacles={"slots": 2})
     scenario = private_scenario(tmp_path, lab=lab_file, duration_s=30.0, control={"stop_ramp_s": 1.0, "start_ramp_s": 0.5})
-    lab = yaml.safe_load(scenario.read_text())["lab"]
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    proc = _run_with_sim(scenario, runs)
-    try:
-        run_dir = wait_for_state(runs, "running", proc)
+    with _running_with_sim(tmp_path, scenario) as (proc, run_dir, lab):
         (tmp_path / "p.yaml").write_text(yaml.safe_dump({"path": NEW_PATH}))
         (tmp_path / "bad.yaml").write_text(yaml.safe_dump({"obstacles": [{"center": [1.0, 0.0], "r_s": 5.0}]}))
         (tmp_path / "o.yaml").write_text(yaml.safe_dump(NEW_OBSTACLES))
@@ -265,10 +272,6 @@ def test_ctl_mission_changes_a_running_daemon_s_path_and_obstacles_and_refuses_a
                 time.sleep(0.1)
         assert ctl("stop", Path(lab)).returncode == 0
         proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     log = log_reader.load(run_dir)
     first, changed = log.channel("/mission")
     assert "change" not in first and changed["change"]["verdict"] == "applied" and changed["waypoints"][-1] == [40.0, 3.0]
@@ -288,15 +291,10 @@ def test_ctl_mission_prints_a_refusal_at_the_safe_point_and_exits_7(tmp_path):
     """A change that is valid when it arrives (its obstacle's track starts r_s + 0.5 m from the robot) but not
     at its safe point (the obstacle, on timed waypoints below the robot's speed, is where the robot is by then):
     ctl waits for the verdict and prints the refusal, exit 7; the run goes on with its mission."""
-    from support.run_support import ctl, private_scenario, wait_for_state
+    from support.run_support import ctl, private_scenario
 
     scenario = private_scenario(tmp_path, duration_s=60.0, control={"stop_ramp_s": 1.0})
-    lab = yaml.safe_load(scenario.read_text())["lab"]
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    proc = _run_with_sim(scenario, runs)
-    try:
-        run_dir = wait_for_state(runs, "running", proc)
+    with _running_with_sim(tmp_path, scenario) as (proc, run_dir, lab):
         deadline = time.monotonic() + 60.0
         cm: list = []
         while not cm or cm[-1]["t"] < 10.0:  # the track must start far enough back for its speed bound
@@ -311,10 +309,6 @@ def test_ctl_mission_prints_a_refusal_at_the_safe_point_and_exits_7(tmp_path):
         refused = _ctl_mission(lab, "--obstacles", str(tmp_path / "o.yaml"))
         assert ctl("stop", Path(lab)).returncode == 0
         proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert refused.returncode == ExitCode.REFUSED, (refused.stdout, refused.stderr)
     reply, verdict = (json.loads(line) for line in refused.stdout.splitlines())
     assert reply["accepted"] is True and verdict["id"] == reply["id"] and verdict["verdict"] == "refused"

@@ -5,11 +5,12 @@ re-baselining on it without a reconnect."""
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 
 import qtm_rt
 from qtm_rt.packet import QRTEvent, QRTPacket
 
-from drivers.qtm_mocap import QtmMocap
+from drivers.qtm_mocap import QtmMocap, QtmStats
 from mamba_core.config.scenario import MocapSim, QtmServerSim
 from mamba_vocabulary.samples import PoseSample
 from sim_plant.qtm_server import QtmServer
@@ -83,29 +84,35 @@ def test_new_measurement_does_what_new_and_start_do() -> None:
                       QRTEvent.EventCaptureStarted]
 
 
+async def _across_a_new_measurement(transport: str, before: int, after: int, events_s: float,
+                                    heard: Callable[[list[PoseSample]], bool]) -> tuple[list[PoseSample], QtmStats]:
+    """The driver on the emulator's stream: ``before`` captures (until one sample came), a new measurement,
+    ``events_s`` for its events to come (0: its frames first), ``after`` captures more, until ``heard``."""
+    server = QtmServer(spec(), MOCAP)
+    await server.start()
+    samples: list[PoseSample] = []
+    mocap = QtmMocap(driver_spec(server.port, transport=transport), samples.append)
+    await mocap.start()
+    for k in range(before):
+        server.publish(0.01 * k, pose_at(k))
+    await until(lambda: len(samples) >= before // 10)
+    server.new_measurement()
+    await asyncio.sleep(events_s)
+    for k in range(before, before + after):
+        server.publish(0.01 * k, pose_at(k))
+    await until(lambda: heard(samples))
+    stats = mocap.stats
+    await mocap.stop()
+    await server.stop()
+    return samples, stats
+
+
 def test_the_driver_follows_a_new_measurement_without_reconnecting() -> None:
     """Frames of the new measurement may come before its event (UDP, or a simulation faster than real
     time): the numbering going back to 1 is enough."""
-    async def scenario(transport: str):
-        server = QtmServer(spec(), MOCAP)
-        await server.start()
-        samples: list[PoseSample] = []
-        mocap = QtmMocap(driver_spec(server.port, transport=transport), samples.append)
-        await mocap.start()
-        for k in range(300):  # 3 s of capture
-            server.publish(0.01 * k, pose_at(k))
-        await until(lambda: len(samples) >= 30)
-        server.new_measurement()
-        for k in range(300, 400):  # at once, before the events leave (20 ms later)
-            server.publish(0.01 * k, pose_at(k))
-        await until(lambda: len(samples) >= 40)
-        stats = mocap.stats
-        await mocap.stop()
-        await server.stop()
-        return samples, stats
-
     for transport in ("tcp", "udp"):
-        samples, stats = run(scenario(transport))
+        # 3 s of capture, then 1 s more at once, before the events leave (20 ms later)
+        samples, stats = run(_across_a_new_measurement(transport, 300, 100, 0.0, lambda got: len(got) >= 40))
         assert [s.frame for s in samples[30:40]] == list(range(10, 101, 10)), transport
         assert samples[30].t == 0.09 and stats.restarts == 1 and stats.reconnects == 0, (transport, stats)
         assert all(s.valid for s in samples)
@@ -116,26 +123,8 @@ def test_a_new_measurement_just_after_the_stream_began_repeats_no_refusal() -> N
     run): its first streamed frame has the number and the timestamp of the last one delivered before it,
     and is a new frame all the same once QTM said a capture started (before, it was refused as a duplicate:
     test_qtm_daemon's run over UDP with a capture lost one frame in two runs of five)."""
-    async def scenario(transport: str):
-        server = QtmServer(spec(), MOCAP)
-        await server.start()
-        samples: list[PoseSample] = []
-        mocap = QtmMocap(driver_spec(server.port, transport=transport), samples.append)
-        await mocap.start()
-        for k in range(10):
-            server.publish(0.01 * k, pose_at(k))
-        await until(lambda: len(samples) >= 1)
-        server.new_measurement()
-        await asyncio.sleep(0.2)  # its events have come
-        for k in range(10, 30):
-            server.publish(0.01 * k, pose_at(k))
-        await until(lambda: any(s.frame == 20 for s in samples))
-        stats = mocap.stats
-        await mocap.stop()
-        await server.stop()
-        return samples, stats
-
     for transport in ("tcp", "udp"):
-        samples, stats = run(scenario(transport))
+        samples, stats = run(_across_a_new_measurement(transport, 10, 20, 0.2,
+                                                       lambda got: any(s.frame == 20 for s in got)))
         assert [(s.frame, s.t) for s in samples[:3]] == [(10, 0.09), (10, 0.09), (20, 0.19)], transport
         assert stats.rejected == stats.duplicates == 0, (transport, stats)
